@@ -1,0 +1,80 @@
+"""Classical baselines: keypoints, ratio test and a robust homography (the paper's SIFT+H)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .correspondence import Correspondence
+from .geometry import homography_map, inside
+
+
+@dataclass(frozen=True)
+class KeypointConfig:
+    """Settings of a keypoint + homography matcher."""
+
+    detector: str = "sift"          # "sift" or "orb"
+    max_features: int = 8000
+    ratio: float = 0.8              # Lowe's ratio test
+    ransac_thresh: float = 3.0      # MAGSAC inlier threshold, pixels
+    min_matches: int = 4            # below this the matcher gives up
+    min_inliers: int = 8            # a homography from fewer inliers is nearly always wrong
+
+
+SIFT_H = KeypointConfig(detector="sift")
+ORB_H = KeypointConfig(detector="orb", max_features=5000)
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+class KeypointHomographyMatcher:
+    """Detect, describe, match with the ratio test, fit a homography with MAGSAC."""
+
+    def __init__(self, config: KeypointConfig, name: str):
+        self.config = config
+        self.name = name
+        if config.detector == "sift":
+            self._det = cv2.SIFT_create(nfeatures=config.max_features)
+            self._norm = cv2.NORM_L2
+        elif config.detector == "orb":
+            self._det = cv2.ORB_create(nfeatures=config.max_features)
+            self._norm = cv2.NORM_HAMMING
+        else:
+            raise ValueError(f"unknown detector {config.detector!r}")
+
+    def estimate_homography(self, marker: np.ndarray, image: np.ndarray) -> np.ndarray | None:
+        """Marker->image homography ``(3, 3)``, or None when matching fails."""
+        c = self.config
+        k1, d1 = self._det.detectAndCompute(_gray(marker), None)
+        k2, d2 = self._det.detectAndCompute(_gray(image), None)
+        if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+            return None
+        pairs = cv2.BFMatcher(self._norm).knnMatch(d1, d2, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < c.ratio * p[1].distance]
+        if len(good) < c.min_matches:
+            return None
+        src = np.float64([k1[g.queryIdx].pt for g in good])
+        dst = np.float64([k2[g.trainIdx].pt for g in good])
+        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, c.ransac_thresh,
+                                     maxIters=10000, confidence=0.999)
+        if H is None or mask is None or int(mask.sum()) < c.min_inliers:
+            return None
+        if not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
+            return None
+        H = H / H[2, 2]
+        if np.linalg.det(H[:2, :2]) <= 0:  # a mirrored marker is a wrong fit
+            return None
+        return H
+
+    def match(self, marker: np.ndarray, image: np.ndarray) -> Correspondence:
+        """Correspondence of every marker pixel; all NaN with confidence 0 on failure."""
+        hm, wm = marker.shape[:2]
+        H = self.estimate_homography(marker, image)
+        if H is None:
+            return Correspondence.failed(hm, wm)
+        m = homography_map(H, hm, wm)
+        conf = inside(m, *image.shape[:2]).astype(np.float32)
+        return Correspondence(m, conf, H)

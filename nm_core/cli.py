@@ -1,0 +1,215 @@
+"""The ``nm_core`` command line: it parses and reports; the library does the work."""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+EXAMPLES = """examples:
+  nm_core synth -o fm_test --n 200 --seed 1 --photometric default
+  nm_core match marker.png photo.jpg -o match.npz --viz match.png
+  nm_core eval fm_test --method sift-h,orb-h --json scores.json
+  nm_core convert-oxford ../shared/data/oxford/graf -o oxford_graf
+"""
+
+
+def _size(text: str) -> tuple[int, int]:
+    """'640x480' -> (480, 640), i.e. (height, width)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 640x480, not {text!r}")
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"size {text} is too small (16x16 at least)")
+    return h, w
+
+
+def _methods(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("no method named")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .matchers import METHODS
+
+    p = argparse.ArgumentParser(prog="nm_core", description="Marker correspondence: match, "
+                                "synthesize FlyingMarkers, evaluate.", epilog=EXAMPLES,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("match", help="find a marker in an image",
+                       epilog="example: nm_core match marker.png photo.jpg -o match.npz --viz match.png")
+    m.add_argument("marker")
+    m.add_argument("image")
+    m.add_argument("-o", "--output", required=True, help=".npz with map, confidence, homography")
+    m.add_argument("--method", default="sift-h", help=f"one of {', '.join(METHODS)}")
+    m.add_argument("--viz", help="also write a picture of the result (.png)")
+    m.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+
+    s = sub.add_parser("synth", help="write a FlyingMarkers pair folder",
+                       epilog="example: nm_core synth -o fm_test --n 200 --seed 1")
+    s.add_argument("-o", "--output", required=True, help="folder to create")
+    s.add_argument("--n", type=int, default=100, help="number of pairs")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--size", type=_size, default=(480, 640), help="image size WxH (default 640x480)")
+    s.add_argument("--marker-size", type=_size, default=None, help="marker size WxH (default: --size)")
+    s.add_argument("--photometric", default="default", choices=("none", "default", "harsh"))
+    s.add_argument("--images", default="builtin:test",
+                   help="image folder, or builtin:test (default) / builtin:train")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    s.add_argument("--quiet", action="store_true")
+
+    e = sub.add_parser("eval", help="score methods on a pair folder",
+                       epilog="example: nm_core eval fm_test --method sift-h,orb-h")
+    e.add_argument("folder")
+    e.add_argument("--method", type=_methods, default=["sift-h"], help="comma-separated names")
+    e.add_argument("--json", help="also write per-pair scores as JSON")
+    e.add_argument("--overwrite", action="store_true")
+    e.add_argument("--quiet", action="store_true")
+
+    c = sub.add_parser("convert-oxford", help="Oxford affine sequence -> pair folder",
+                       epilog="example: nm_core convert-oxford oxford/graf -o oxford_graf")
+    c.add_argument("sequence")
+    c.add_argument("-o", "--output", required=True)
+    c.add_argument("--overwrite", action="store_true")
+    return p
+
+
+def _new_folder(path: str, overwrite: bool):
+    """A temporary folder beside ``path`` that replaces it on success (see _commit_folder)."""
+    from .outputs import OutputError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise OutputError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
+    if not out.parent.resolve().is_dir():
+        raise OutputError(f"{out}: folder {out.parent} does not exist")
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
+
+
+def _commit_folder(tmp: Path, path: str) -> None:
+    out = Path(path)
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+
+
+def cmd_match(a) -> int:
+    from . import load_matcher
+    from .images import load_image, save_image
+    from .outputs import atomic_output, check_output
+    from .viz import visualize
+
+    marker, image = load_image(a.marker), load_image(a.image)
+    check_output(a.output, inputs=(a.marker, a.image), overwrite=a.overwrite)
+    if a.viz:
+        check_output(a.viz, inputs=(a.marker, a.image), overwrite=a.overwrite)
+    matcher = load_matcher(a.method)
+    t0 = time.perf_counter()
+    c = matcher.match(marker, image)
+    dt = time.perf_counter() - t0
+    H = c.homography if c.homography is not None else np.full((3, 3), np.nan)
+    with atomic_output(a.output, inputs=(a.marker, a.image), overwrite=a.overwrite) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, map=c.map, confidence=c.confidence, homography=H)
+    if a.viz:
+        with atomic_output(a.viz, inputs=(a.marker, a.image), overwrite=a.overwrite) as tmp:
+            save_image(tmp, visualize(marker, image, c))
+    vis = float((c.confidence >= 0.5).mean())
+    state = f"found, {vis:.0%} of the marker visible" if c.found else "marker not found"
+    print(f"{a.method}: {state} ({dt:.2f} s) -> {a.output}")
+    return 0 if c.found else 3
+
+
+def cmd_synth(a) -> int:
+    from tqdm import tqdm
+
+    from .pairs import write_pair
+    from .synth import ImagePool, make_pair
+    from .synth.flyingmarkers import config_for
+
+    if a.n < 1:
+        raise ValueError("--n must be at least 1")
+    cfg = config_for(a.photometric, a.size, a.marker_size)
+    pool = ImagePool(a.images)
+    tmp = _new_folder(a.output, a.overwrite)
+    try:
+        kinds = {}
+        for i in tqdm(range(a.n), desc="synth", unit="pair", disable=a.quiet):
+            p = make_pair(pool, cfg, a.seed, i)
+            kinds[p.kind] = kinds.get(p.kind, 0) + 1
+            write_pair(tmp / f"{i:04d}", p.marker, p.image, homography=p.homography,
+                       map=p.map, valid=p.valid, image_ref=p.image_ref)
+        meta = {"seed": a.seed, "n": a.n, "images": a.images, "photometric": a.photometric,
+                "config": asdict(cfg)}
+        (tmp / "synth.json").write_text(json.dumps(meta, indent=1, default=list))
+        _commit_folder(tmp, a.output)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    print(f"wrote {a.n} pairs to {a.output} ({', '.join(f'{k} {v}' for k, v in sorted(kinds.items()))})")
+    return 0
+
+
+def cmd_eval(a) -> int:
+    from . import load_matcher
+    from .evaluate import evaluate, format_table, to_json
+    from .outputs import atomic_output, check_output
+    from .pairs import pair_dirs
+
+    pair_dirs(a.folder)  # fail on a bad folder before loading any model
+    if a.json:
+        check_output(a.json, overwrite=a.overwrite)
+    matchers = [load_matcher(n) for n in a.method]
+    summaries, scores = evaluate(a.folder, matchers, quiet=a.quiet)
+    print(f"{a.folder}: {summaries[0].pairs} pairs")
+    print(format_table(summaries))
+    if a.json:
+        with atomic_output(a.json, overwrite=a.overwrite) as tmp:
+            tmp.write_text(to_json(summaries, scores))
+    return 0
+
+
+def cmd_convert_oxford(a) -> int:
+    from .datasets import convert_oxford
+
+    tmp = _new_folder(a.output, a.overwrite)
+    try:
+        n = len(convert_oxford(a.sequence, tmp))
+        _commit_folder(tmp, a.output)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    print(f"wrote {n} pairs to {a.output}")
+    return 0
+
+
+COMMANDS = {"match": cmd_match, "synth": cmd_synth, "eval": cmd_eval,
+            "convert-oxford": cmd_convert_oxford}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        print("nm_core: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError) as e:
+        print(f"nm_core: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

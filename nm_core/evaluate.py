@@ -1,0 +1,139 @@
+"""Score matchers on a pair folder: PCK / EPE against truth, warped-marker SSIM / PSNR."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from .geometry import inside, warp_marker
+from .matchers import Matcher
+from .metrics import endpoint_error, masked_psnr, masked_ssim, pck
+from .pairs import pair_dirs, read_pair
+
+THRESHOLDS = (1, 3, 5)
+
+
+@dataclass(frozen=True)
+class PairScore:
+    """One method on one pair. Truth-based fields are NaN where the pair has no truth."""
+
+    pair: str
+    failed: bool
+    pck1: float
+    pck3: float
+    pck5: float
+    epe: float          # mean over valid pixels the method located
+    ssim: float
+    psnr: float
+    coverage: float     # |S'| over the true marker area in the image (or the image area)
+    seconds: float
+
+
+@dataclass(frozen=True)
+class MethodSummary:
+    """Means over pairs; SSIM / PSNR / coverage over the pairs the method did not fail on."""
+
+    method: str
+    pairs: int
+    pck1: float
+    pck3: float
+    pck5: float
+    epe: float
+    ssim_mean: float
+    ssim_median: float
+    psnr_mean: float
+    psnr_median: float
+    coverage: float
+    failure_rate: float
+    seconds: float
+
+
+def score_pair(matcher: Matcher, rec) -> PairScore:
+    """Run ``matcher`` on one PairRecord and score it."""
+    t0 = time.perf_counter()
+    c = matcher.match(rec.marker, rec.image)
+    seconds = time.perf_counter() - t0
+    nan = float("nan")
+    p1 = p3 = p5 = epe_mean = nan
+    if rec.map is not None:
+        epe = endpoint_error(c.map, rec.map)
+        valid = rec.valid
+        p1, p3, p5 = (pck(epe, valid, t) for t in THRESHOLDS)
+        located = valid & np.isfinite(epe)
+        epe_mean = float(epe[located].mean()) if located.any() else nan
+    shape = rec.image.shape[:2]
+    target = rec.image_ref if rec.image_ref is not None else rec.image
+    ssim = psnr = coverage = nan
+    if c.found:
+        warped, covered = warp_marker(rec.marker, c.map, shape, c.confidence, c.homography)
+        ssim = masked_ssim(warped, target, covered)
+        psnr = masked_psnr(warped, target, covered)
+        if rec.map is not None:
+            in_view = inside(rec.map, *shape).astype(np.float32)
+            _, truth_area = warp_marker(rec.marker, rec.map, shape, in_view, rec.homography)
+            coverage = float(covered.sum() / max(truth_area.sum(), 1))
+        else:
+            coverage = float(covered.mean())
+    return PairScore(rec.name, not c.found, p1, p3, p5, epe_mean, ssim, psnr, coverage, seconds)
+
+
+def _mean(v):
+    v = [x for x in v if not math.isnan(x)]
+    return float(np.mean(v)) if v else float("nan")
+
+
+def _median(v):
+    v = [x for x in v if not math.isnan(x)]
+    return float(np.median(v)) if v else float("nan")
+
+
+def summarize(method: str, scores: list[PairScore]) -> MethodSummary:
+    ok = [s for s in scores if not s.failed]
+    return MethodSummary(
+        method, len(scores),
+        _mean([s.pck1 for s in scores]), _mean([s.pck3 for s in scores]),
+        _mean([s.pck5 for s in scores]), _mean([s.epe for s in scores]),
+        _mean([s.ssim for s in ok]), _median([s.ssim for s in ok]),
+        _mean([s.psnr for s in ok if math.isfinite(s.psnr)]),
+        _median([s.psnr for s in ok]),
+        _mean([s.coverage for s in ok]),
+        float(np.mean([s.failed for s in scores])) if scores else float("nan"),
+        _mean([s.seconds for s in scores]))
+
+
+def evaluate(folder: str | os.PathLike, matchers: list[Matcher], quiet: bool = False
+             ) -> tuple[list[MethodSummary], dict[str, list[PairScore]]]:
+    """Score every matcher on every pair of ``folder``; pairs are read once."""
+    dirs = pair_dirs(folder)
+    scores: dict[str, list[PairScore]] = {m.name: [] for m in matchers}
+    for d in tqdm(dirs, desc="eval", unit="pair", disable=quiet):
+        rec = read_pair(d)
+        for m in matchers:
+            scores[m.name].append(score_pair(m, rec))
+    return [summarize(m.name, scores[m.name]) for m in matchers], scores
+
+
+def format_table(summaries: list[MethodSummary]) -> str:
+    """A Markdown table of the summaries, one row per method."""
+    head = ("| method | PCK-1 | PCK-3 | PCK-5 | EPE | SSIM mean / median | PSNR mean / median "
+            "| coverage | failed | s / pair |")
+    rows = [head, "|" + "---|" * 10]
+    f = lambda x, d=3: "-" if math.isnan(x) else f"{x:.{d}f}"
+    for s in summaries:
+        rows.append(f"| {s.method} | {f(s.pck1)} | {f(s.pck3)} | {f(s.pck5)} | {f(s.epe, 2)} "
+                    f"| {f(s.ssim_mean)} / {f(s.ssim_median)} | {f(s.psnr_mean, 2)} / {f(s.psnr_median, 2)} "
+                    f"| {f(s.coverage)} | {s.failure_rate:.3f} | {f(s.seconds)} |")
+    return "\n".join(rows)
+
+
+def to_json(summaries: list[MethodSummary], scores: dict[str, list[PairScore]]) -> str:
+    clean = lambda d: {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                       for k, v in d.items()}
+    return json.dumps({"summary": [clean(asdict(s)) for s in summaries],
+                       "pairs": {k: [clean(asdict(p)) for p in v] for k, v in scores.items()}},
+                      indent=1)

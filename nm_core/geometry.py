@@ -1,0 +1,173 @@
+"""Pure geometry on correspondence maps.
+
+Pixel convention, used everywhere in nm_core and markeredit: integer coordinates are
+pixel centres, x grows to the right, y grows down (OpenCV's convention). A pixel at
+row ``r`` and column ``c`` has coordinates ``(x, y) = (c, r)``; the image spans
+``[-0.5, W - 0.5] x [-0.5, H - 0.5]``.
+
+A *map* is a float array ``(Hm, Wm, 2)`` holding, for every marker pixel, the
+``(x, y)`` location in the other image; ``NaN`` where unknown.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def pixel_grid(h: int, w: int, dtype=np.float64) -> np.ndarray:
+    """Coordinates of every pixel centre. Returns ``(h, w, 2)`` with ``[..., 0] = x``."""
+    ys, xs = np.mgrid[0:h, 0:w]
+    return np.stack([xs, ys], axis=-1).astype(dtype)
+
+
+def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Map points ``(..., 2)`` through a ``(3, 3)`` homography. Points at infinity become NaN."""
+    pts = np.asarray(pts, dtype=np.float64)
+    flat = pts.reshape(-1, 2)
+    hom = flat @ H[:, :2].T + H[:, 2]
+    w = hom[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = hom[:, :2] / w
+    out[np.abs(w[:, 0]) < 1e-12] = np.nan
+    return out.reshape(pts.shape)
+
+
+def homography_map(H: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Dense map ``(h, w, 2)`` float32 of a marker of size ``h x w`` through ``H``."""
+    return apply_homography(H, pixel_grid(h, w)).astype(np.float32)
+
+
+def scale_matrix(sx: float, sy: float) -> np.ndarray:
+    """Homography that resizes an image by ``(sx, sy)`` under the pixel-centre convention.
+
+    ``x' = (x + 0.5) * sx - 0.5``: pixel edges, not centres, scale.
+    """
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def resize_map(m: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Resample a map ``(hm, wm, 2)`` onto a marker grid of ``h x w`` (values unchanged).
+
+    Only the sampling grid changes; the stored image coordinates are not rescaled.
+    """
+    return cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def inside(m: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Boolean ``(...)``: whether points ``(..., 2)`` fall inside an ``h x w`` image."""
+    x, y = m[..., 0], m[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+
+
+def sample(img: np.ndarray, m: np.ndarray, border_value=0) -> np.ndarray:
+    """Bilinearly sample ``img`` ``(H, W[, C])`` at the points of map ``m`` ``(h, w, 2)``.
+
+    NaN points read ``border_value``. Returns ``(h, w[, C])`` in ``img``'s dtype.
+    """
+    mx = np.nan_to_num(m[..., 0], nan=-1e6).astype(np.float32)
+    my = np.nan_to_num(m[..., 1], nan=-1e6).astype(np.float32)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=border_value)
+
+
+def fit_homography(m: np.ndarray, weight: np.ndarray | None = None, stride: int = 4,
+                   thresh: float = 3.0) -> np.ndarray | None:
+    """Robust best-fit marker->image homography of a dense map.
+
+    m: ``(h, w, 2)`` map; weight: ``(h, w)`` confidence, pixels below 0.5 are ignored.
+    Returns ``(3, 3)`` float64 or None when fewer than 8 usable pixels remain.
+    """
+    grid = pixel_grid(*m.shape[:2])[::stride, ::stride].reshape(-1, 2)
+    dst = m[::stride, ::stride].reshape(-1, 2).astype(np.float64)
+    ok = np.isfinite(dst).all(axis=1)
+    if weight is not None:
+        ok &= weight[::stride, ::stride].reshape(-1) >= 0.5
+    if ok.sum() < 8:
+        return None
+    H, _ = cv2.findHomography(grid[ok], dst[ok], cv2.USAC_MAGSAC, thresh, maxIters=2000,
+                              confidence=0.999)
+    if H is None or not np.isfinite(H).all():
+        return None
+    return H / H[2, 2]
+
+
+def map_jacobian(m: np.ndarray) -> np.ndarray:
+    """Per-pixel Jacobian ``(h, w, 2, 2)`` of a map by central differences.
+
+    ``J[..., i, j] = d m_i / d x_j`` with ``x_0 = x`` (columns) and ``x_1 = y`` (rows).
+    """
+    J = np.empty(m.shape[:2] + (2, 2), np.float32)
+    for i in range(2):
+        gy, gx = np.gradient(m[..., i].astype(np.float32))
+        J[..., i, 0] = gx
+        J[..., i, 1] = gy
+    return J
+
+
+def invert_map(m: np.ndarray, shape: tuple[int, int], init_h: np.ndarray | None = None,
+               iters: int = 8, tol: float = 0.5) -> np.ndarray:
+    """Invert a marker->image map into an image->marker map by Newton's method.
+
+    m: ``(hm, wm, 2)`` map, smooth and locally invertible where finite.
+    shape: ``(H, W)`` of the image. init_h: ``(3, 3)`` marker->image homography for the
+    starting guess (fitted from ``m`` when None).
+    Returns ``(H, W, 2)`` float32 marker coordinates; NaN where no marker point lands
+    within ``tol`` pixels.
+    """
+    hm, wm = m.shape[:2]
+    H, W = shape
+    if init_h is None:
+        init_h = fit_homography(m)
+    out = np.full((H, W, 2), np.nan, np.float32)
+    if init_h is None:
+        return out
+    q = pixel_grid(H, W, np.float32)
+    p = apply_homography(np.linalg.inv(init_h), q).astype(np.float32)
+    # Edge values are replicated outside the marker so Newton steps stay defined there.
+    mf = m.astype(np.float32)
+    J = map_jacobian(mf).reshape(hm, wm, 4)
+    for _ in range(iters):
+        f = sample_replicate(mf, p)
+        j = sample_replicate(J, p).reshape(H, W, 2, 2)
+        r = q - f
+        det = j[..., 0, 0] * j[..., 1, 1] - j[..., 0, 1] * j[..., 1, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dx = (j[..., 1, 1] * r[..., 0] - j[..., 0, 1] * r[..., 1]) / det
+            dy = (-j[..., 1, 0] * r[..., 0] + j[..., 0, 0] * r[..., 1]) / det
+        step = np.stack([dx, dy], -1)
+        step = np.clip(np.nan_to_num(step, nan=0.0), -50, 50)
+        p = p + step
+    f = sample_replicate(mf, p)
+    err = np.linalg.norm(f - q, axis=-1)
+    ok = np.isfinite(err) & (err < tol) & inside(p, hm, wm)
+    out[ok] = p[ok]
+    return out
+
+
+def sample_replicate(img: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Bilinear sample of a float ``img`` ``(h, w, C)`` at ``p`` ``(H, W, 2)``, edges replicated."""
+    px = np.nan_to_num(p[..., 0], nan=-1e6).astype(np.float32)
+    py = np.nan_to_num(p[..., 1], nan=-1e6).astype(np.float32)
+    out = cv2.remap(img, px, py, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(p.shape[:2] + img.shape[2:])
+
+
+def warp_marker(marker: np.ndarray, m: np.ndarray, shape: tuple[int, int],
+                confidence: np.ndarray | None = None,
+                init_h: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Render the marker into the image frame along a map.
+
+    marker: ``(hm, wm, 3)`` uint8; m: ``(hm, wm, 2)`` map; shape: ``(H, W)`` of the image.
+    confidence: ``(hm, wm)``; image pixels whose marker point has confidence below 0.5
+    are left uncovered. init_h: starting homography for the inversion (see invert_map).
+    Returns ``(warped (H, W, 3) uint8, covered (H, W) bool)``.
+    """
+    inv = invert_map(m, shape, init_h=init_h)
+    if confidence is not None:
+        vis = sample(confidence.astype(np.float32), inv) >= 0.5
+        inv[~vis] = np.nan
+    covered = np.isfinite(inv).all(-1)
+    warped = sample(marker, inv)
+    warped[~covered] = 0
+    return warped, covered

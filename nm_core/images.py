@@ -1,0 +1,73 @@
+"""Reading and writing images as uint8 RGB arrays, whatever their stored format."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+class ImageError(ValueError):
+    """An image file that cannot be read or written; the message names the file."""
+
+
+def to_rgb8(img: np.ndarray) -> np.ndarray:
+    """Convert grayscale, RGBA, 16-bit or float images ``(H, W[, C])`` to uint8 RGB ``(H, W, 3)``.
+
+    RGBA is composited over black (transparent marker areas carry no texture).
+    """
+    a = np.asarray(img)
+    if a.dtype == np.uint16:
+        a = (a.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif a.dtype == bool:
+        a = a.astype(np.uint8) * 255
+    elif np.issubdtype(a.dtype, np.floating):
+        scale = 255.0 if a.max(initial=0) <= 1.0 else 1.0
+        a = np.clip(a * scale + 0.5, 0, 255).astype(np.uint8)
+    elif a.dtype != np.uint8:
+        a = np.clip(a, 0, 255).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    elif a.ndim == 3 and a.shape[2] == 1:
+        a = np.repeat(a, 3, axis=2)
+    elif a.ndim == 3 and a.shape[2] == 4:
+        alpha = a[..., 3:4].astype(np.float32) / 255.0
+        a = (a[..., :3].astype(np.float32) * alpha + 0.5).astype(np.uint8)
+    elif a.ndim == 3 and a.shape[2] == 2:  # gray + alpha
+        alpha = a[..., 1:2].astype(np.float32) / 255.0
+        a = np.repeat((a[..., :1].astype(np.float32) * alpha + 0.5).astype(np.uint8), 3, axis=2)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ImageError(f"unsupported image shape {img.shape}")
+    return np.ascontiguousarray(a)
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file into uint8 RGB ``(H, W, 3)``; raises ImageError naming the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ImageError(f"{p}: no such file")
+    data = np.fromfile(p, dtype=np.uint8)
+    if data.size == 0:
+        raise ImageError(f"{p}: file is empty")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageError(f"{p}: not a readable image")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    return to_rgb8(img)
+
+
+def save_image(path: str | os.PathLike, img: np.ndarray) -> None:
+    """Write a uint8 RGB ``(H, W, 3)`` or gray ``(H, W)`` image; the format follows the suffix."""
+    p = Path(path)
+    a = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(p.suffix or ".png", a)
+    if not ok:
+        raise ImageError(f"{p}: cannot encode an image with suffix {p.suffix!r}")
+    try:
+        buf.tofile(p)
+    except OSError as e:
+        raise ImageError(f"{p}: cannot write ({e.strerror})") from e
