@@ -81,6 +81,19 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("sequence")
     c.add_argument("-o", "--output", required=True)
     c.add_argument("--overwrite", action="store_true")
+    t = sub.add_parser("train", help="train MarkerNet on FlyingMarkers",
+                       epilog="example: nm_core train --preset cpu-small -o runs/small --steps 4000")
+    t.add_argument("--preset", default="cpu-small", help="cpu-small (default), paper, tiny")
+    t.add_argument("-o", "--output", required=True, help="run folder (checkpoints, log, curve)")
+    t.add_argument("--steps", type=int, help="override the preset's step count")
+    t.add_argument("--batch", type=int, help="override the preset's batch size")
+    t.add_argument("--images", help="train on this image folder instead of builtin:train")
+    t.add_argument("--seed", type=int, help="override the preset's seed")
+    t.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    t.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after N steps of this run")
+    t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
+    t.add_argument("--threads", type=int, help="torch CPU threads")
+    t.add_argument("--quiet", action="store_true")
     return p
 
 
@@ -195,8 +208,30 @@ def cmd_convert_oxford(a) -> int:
     return 0
 
 
+def cmd_train(a) -> int:
+    from dataclasses import replace
+
+    from .train import TRAIN_PRESETS, train
+
+    if a.preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown preset {a.preset!r}; choose from {', '.join(TRAIN_PRESETS)}")
+    over = {k: v for k, v in (("steps", a.steps), ("batch", a.batch), ("images", a.images),
+                              ("seed", a.seed), ("threads", a.threads)) if v is not None}
+    cfg = replace(TRAIN_PRESETS[a.preset], **over)
+    if cfg.images != "builtin:train":
+        from .synth import ImagePool
+
+        ImagePool(cfg.images)  # a bad folder fails now, not inside a worker
+    best = train(cfg, a.output, resume=a.resume, quiet=a.quiet, device=a.device,
+                 stop_after=a.stop_after)
+    if int(__import__("os").environ.get("RANK", "0")) == 0:
+        print(f"best validation at step {best.get('step')}: "
+              + ", ".join(f"{k} {v:.3f}" for k, v in best.items() if k.startswith("pck")))
+    return 0
+
+
 COMMANDS = {"match": cmd_match, "synth": cmd_synth, "eval": cmd_eval,
-            "convert-oxford": cmd_convert_oxford}
+            "convert-oxford": cmd_convert_oxford, "train": cmd_train}
 
 
 def main(argv: list[str] | None = None) -> int:

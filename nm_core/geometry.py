@@ -124,12 +124,13 @@ def invert_map(m: np.ndarray, shape: tuple[int, int], init_h: np.ndarray | None 
         return out
     q = pixel_grid(H, W, np.float32)
     p = apply_homography(np.linalg.inv(init_h), q).astype(np.float32)
-    # Edge values are replicated outside the marker so Newton steps stay defined there.
-    mf = m.astype(np.float32)
-    J = map_jacobian(mf).reshape(hm, wm, 4)
+    # A linearly extrapolated border ring keeps the map exact out to the marker's pixel
+    # edges (-0.5) and Newton steps defined beyond; sampling is shifted by that ring.
+    mp = pad_linear(m.astype(np.float32))
+    J = map_jacobian(mp).reshape(hm + 2, wm + 2, 4)
     for _ in range(iters):
-        f = sample_replicate(mf, p)
-        j = sample_replicate(J, p).reshape(H, W, 2, 2)
+        f = sample_replicate(mp, p + 1)
+        j = sample_replicate(J, p + 1).reshape(H, W, 2, 2)
         r = q - f
         det = j[..., 0, 0] * j[..., 1, 1] - j[..., 0, 1] * j[..., 1, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -138,11 +139,21 @@ def invert_map(m: np.ndarray, shape: tuple[int, int], init_h: np.ndarray | None 
         step = np.stack([dx, dy], -1)
         step = np.clip(np.nan_to_num(step, nan=0.0), -50, 50)
         p = p + step
-    f = sample_replicate(mf, p)
+    f = sample_replicate(mp, p + 1)
     err = np.linalg.norm(f - q, axis=-1)
     ok = np.isfinite(err) & (err < tol) & inside(p, hm, wm)
     out[ok] = p[ok]
     return out
+
+
+def pad_linear(m: np.ndarray) -> np.ndarray:
+    """Pad ``(h, w, C)`` by one pixel on every side with linear extrapolation."""
+    p = np.pad(m, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    p[0] = 2 * p[1] - p[2]
+    p[-1] = 2 * p[-2] - p[-3]
+    p[:, 0] = 2 * p[:, 1] - p[:, 2]
+    p[:, -1] = 2 * p[:, -2] - p[:, -3]
+    return p
 
 
 def sample_replicate(img: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -63,7 +63,8 @@ def _prefilter(marker: np.ndarray, warp: Warp) -> np.ndarray:
     hm, wm = marker.shape[:2]
     c = np.array([[wm / 2, hm / 2], [wm / 2 + 1, hm / 2], [wm / 2, hm / 2 + 1]])
     f = warp.forward(c)
-    scale = np.sqrt(abs(np.cross(f[1] - f[0], f[2] - f[0])))
+    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
+    scale = np.sqrt(abs(ax * by - ay * bx))
     if not np.isfinite(scale) or scale >= 1:
         return marker
     sigma = 0.5 * np.sqrt(1 / scale ** 2 - 1)

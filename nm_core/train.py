@@ -1,0 +1,277 @@
+"""Training MarkerNet on FlyingMarkers (paper section 3.4), top to bottom.
+
+    nm_core train --preset cpu-small -o runs/small            # one process
+    torchrun --nproc_per_node 2 -m nm_core train --preset paper -o runs/paper   # DDP
+
+Every sample is drawn from ``default_rng([seed, index])`` with ``index = step * batch + b``,
+so a run is deterministic for its seed and resumes exactly from its last checkpoint.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from .losses import sequence_l1_loss, visibility_loss
+from .model import MODEL_PRESETS, MarkerNet, ModelConfig
+from .model.checkpoint import config_to_dict, load_model, save_model
+from .synth import ImagePool, make_pair
+from .synth.flyingmarkers import config_for
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    steps: int = 4000
+    batch: int = 4
+    lr: float = 4e-4
+    weight_decay: float = 5e-5
+    pct_start: float = 0.05          # one-cycle warm-up share
+    clip: float = 1.0
+    gamma: float = 0.8               # L_syn stage weighting
+    w_vis: float = 0.5               # visibility loss weight
+    p_init: float = 0.5              # share of steps that start from a perturbed homography
+    photometric: tuple[tuple[str, float], ...] = (("none", 0.2), ("default", 0.5), ("harsh", 0.3))
+    images: str = "builtin:train"
+    seed: int = 0
+    val_every: int = 250
+    val_pairs: int = 48
+    ckpt_every: int = 100
+    workers: int = 1
+    threads: int = 0                 # torch CPU threads; 0 keeps torch's default
+
+
+TINY_MODEL = ModelConfig(work_size=(64, 64), encoder_dims=(8, 12, 16), feature_dim=16,
+                         hidden_dim=16, context_dim=16, corr_levels=2, corr_radius=2, iters=2)
+
+TRAIN_PRESETS = {
+    # The shipped default: a few thousand steps on a 2-core CPU.
+    "cpu-small": TrainConfig(),
+    # The paper's hyper-parameters, for GPU users.
+    "paper": TrainConfig(model=MODEL_PRESETS["paper"], steps=100_000, batch=12, lr=1e-4,
+                         weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8),
+    # For tests: seconds per step.
+    "tiny": TrainConfig(model=TINY_MODEL, steps=6, batch=2, val_every=3, val_pairs=4,
+                        ckpt_every=2, workers=0),
+}
+
+
+# ---------------------------------------------------------------------------- data
+def perturbed_homography_map(gt: np.ndarray, valid: np.ndarray, rng: np.random.Generator,
+                             size: tuple[int, int]) -> np.ndarray:
+    """A classical-looking start: the best-fit homography of the truth with its corners
+    jittered by a few pixels (now and then by many). Returns ``(h, w, 2)`` float32."""
+    from .geometry import apply_homography, homography_map, pixel_grid
+
+    h, w = size
+    g = pixel_grid(h, w)[::4, ::4].reshape(-1, 2)
+    t = gt[::4, ::4].reshape(-1, 2)
+    ok = valid[::4, ::4].reshape(-1) & np.isfinite(t).all(1)
+    if ok.sum() < 8:
+        ok = np.isfinite(t).all(1)
+    H, _ = cv2.findHomography(g[ok], t[ok].astype(np.float64), 0)
+    if H is None:
+        return gt.copy()
+    src = np.float64([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    sigma = rng.uniform(0, 2.0) if rng.random() < 0.85 else rng.uniform(2.0, 8.0)
+    dst = apply_homography(H, src) + rng.normal(0, sigma, (4, 2))
+    Hj = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    return homography_map(Hj, h, w)
+
+
+class FlyingMarkersStream(Dataset):
+    """Sample ``index`` of an endless FlyingMarkers stream, at the model's working size."""
+
+    def __init__(self, cfg: TrainConfig, seed: int):
+        self.cfg, self.seed = cfg, seed
+        self.pool = ImagePool(cfg.images)
+        names, probs = zip(*cfg.photometric)
+        self.synth = [config_for(n, cfg.model.work_size) for n in names]
+        self.probs = np.array(probs) / sum(probs)
+
+    def __len__(self):
+        return 2**62
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        rng = np.random.default_rng([self.seed, index, 1])
+        scfg = self.synth[int(rng.choice(len(self.synth), p=self.probs))]
+        p = make_pair(self.pool, scfg, self.seed, index)
+        init = perturbed_homography_map(p.map, p.valid, rng, p.marker.shape[:2])
+        img = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float() / 255.0
+        gt = np.nan_to_num(p.map, nan=0.0)
+        return {"marker": img(p.marker), "image": img(p.image),
+                "map": torch.from_numpy(gt).permute(2, 0, 1),
+                "valid": torch.from_numpy(p.valid & np.isfinite(p.map).all(-1)),
+                "init": torch.from_numpy(init).permute(2, 0, 1)}
+
+
+class IndexRange(torch.utils.data.Sampler):
+    """Indices ``start .. stop`` with a stride, for resuming and for sharding across ranks."""
+
+    def __init__(self, start: int, stop: int, rank: int = 0, world: int = 1):
+        self.start, self.stop, self.rank, self.world = start, stop, rank, world
+
+    def __iter__(self):
+        return iter(range(self.start + self.rank, self.stop, self.world))
+
+    def __len__(self):
+        return len(range(self.start + self.rank, self.stop, self.world))
+
+
+# ---------------------------------------------------------------------------- validation
+@torch.no_grad()
+def validate(model: MarkerNet, batches: list[dict]) -> dict[str, float]:
+    """PCK-1/3 at the working size, from scratch and from a perturbed homography start."""
+    model.eval()
+    res = {}
+    for mode in ("scratch", "init"):
+        hits1 = hits3 = n = 0.0
+        for b in batches:
+            out = model(b["marker"], b["image"], b["init"] if mode == "init" else None)
+            epe = (out.maps[-1] - b["map"]).norm(dim=1)
+            v = b["valid"]
+            hits1 += float((epe[v] < 1).sum())
+            hits3 += float((epe[v] < 3).sum())
+            n += float(v.sum())
+        res[f"pck1_{mode}"] = hits1 / max(n, 1)
+        res[f"pck3_{mode}"] = hits3 / max(n, 1)
+    model.train()
+    res["score"] = 0.5 * (res["pck3_scratch"] + res["pck3_init"])
+    return res
+
+
+def plot_curve(log: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in log if "loss" in r]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(steps, [r["loss"] for r in log if "loss" in r], lw=0.8)
+    ax[0].set(xlabel="step", ylabel="training loss", yscale="log", title="L_syn + visibility")
+    val = [r for r in log if "pck3_scratch" in r]
+    for k in ("pck3_scratch", "pck3_init", "pck1_init"):
+        ax[1].plot([r["step"] for r in val], [r[k] for r in val], marker="o", ms=3, label=k)
+    ax[1].set(xlabel="step", ylabel="validation PCK", ylim=(0, 1), title="validation")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------- training
+def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False, quiet: bool = False,
+          device: str = "cpu", stop_after: int | None = None) -> dict:
+    """Train, validate and checkpoint into ``run_dir``; returns the best validation record.
+
+    stop_after: end this invocation after so many steps, with a checkpoint, so that a long
+    run can be spread over several sittings with ``resume``.
+    """
+    run = Path(run_dir)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    if device.startswith("cuda") and world > 1:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    main = rank == 0
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.batch % world:
+        raise ValueError(f"batch {cfg.batch} does not split over {world} processes")
+    if main:
+        run.mkdir(parents=True, exist_ok=True)
+        if not resume and (run / "last.pt").exists():
+            raise FileExistsError(f"{run}: holds a run already (pass --resume to continue it)")
+        (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+
+    torch.manual_seed(cfg.seed)
+    model = MarkerNet(cfg.model).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, best, log = 0, {"score": -1.0}, []
+    if resume and (run / "last.pt").exists():
+        m, ck = load_model(run / "last.pt", map_location=device)
+        if ck["model_config"] != config_to_dict(cfg.model):
+            raise ValueError(f"{run}/last.pt was trained with another model config")
+        model.load_state_dict(m.state_dict())
+        opt.load_state_dict(ck["optimizer"])
+        step, best = ck["step"], json.loads(ck["best"])
+        log = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines() if l.strip()]
+        log = [r for r in log if r["step"] <= step]
+    # The schedule is a pure function of (step, steps): replaying it makes a resumed run
+    # identical to an uninterrupted one, and a longer --steps re-plans the remaining cycle.
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(cfg.steps, 1),
+                                                pct_start=cfg.pct_start, cycle_momentum=False,
+                                                anneal_strategy="linear")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # replaying without optimizer steps
+        for _ in range(min(step, cfg.steps - 1)):
+            sched.step()
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+
+    end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
+    per_rank = cfg.batch // world
+    data = DataLoader(FlyingMarkersStream(cfg, cfg.seed), batch_size=per_rank,
+                      sampler=IndexRange(step * cfg.batch, end * cfg.batch, rank, world),
+                      num_workers=cfg.workers, persistent_workers=cfg.workers > 0)
+    val_ds = FlyingMarkersStream(replace(cfg, photometric=(("default", 1.0),)), cfg.seed + 10_000)
+    val = []
+    if main:
+        items = [val_ds[i] for i in range(cfg.val_pairs)]
+        for i in range(0, len(items), 8):
+            val.append({k: torch.stack([it[k] for it in items[i:i + 8]]).to(device) for k in items[0]})
+
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", disable=quiet or not main)
+    t0, model_steps = time.time(), 0
+    for batch in data:
+        b = {k: v.to(device) for k, v in batch.items()}
+        use_init = np.random.default_rng([cfg.seed, step, 2]).random() < cfg.p_init
+        out = net(b["marker"], b["image"], b["init"] if use_init else None)
+        loss = sequence_l1_loss(out.maps, b["map"], b["valid"], cfg.gamma)
+        loss = loss + cfg.w_vis * sum(visibility_loss(v, b["valid"]) for v in out.visibility[-1:])
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss became {loss.item()} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        opt.step()
+        if step + 1 < cfg.steps:
+            sched.step()
+        step += 1
+        model_steps += 1
+        if main:
+            rate = model_steps / (time.time() - t0)
+            bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{rate:.2f} step/s")
+            bar.update(1)
+            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0],
+                   "init": bool(use_init)}
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                rec.update(validate(model, val))
+                if rec["score"] > best["score"]:
+                    best = {k: v for k, v in rec.items()}
+                    save_model(run / "best.pt", model, step=step, best=json.dumps(best))
+            log.append(rec)
+            if step % cfg.ckpt_every == 0 or step == end:
+                with open(run / "log.jsonl", "w") as f:
+                    f.write("".join(json.dumps(r) + "\n" for r in log))
+                save_model(run / "last.pt", model, step=step, best=json.dumps(best),
+                           optimizer=opt.state_dict())
+                plot_curve(log, run / "curve.png")
+    bar.close()
+    if world > 1:
+        dist.barrier()
+    return best

@@ -1,0 +1,68 @@
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from nm_core.model import MarkerNet
+from nm_core.model.checkpoint import CheckpointError, load_model, save_model
+from nm_core.train import TINY_MODEL, TRAIN_PRESETS, train
+
+
+def test_forward_shapes_and_warm_start():
+    net = MarkerNet(TINY_MODEL).eval()
+    m, i = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        out = net(m, i, iters=3)
+        assert len(out.maps) == 4 and len(out.visibility) == 4
+        assert out.maps[-1].shape == (2, 2, 64, 64) and out.visibility[-1].shape == (2, 1, 64, 64)
+        init = torch.rand(2, 2, 64, 64) * 60
+        warm = net(m, i, init, iters=2)
+        # stage 0 of a warm start is the start itself, exactly, at full resolution
+        torch.testing.assert_close(warm.maps[0], init)
+
+
+def test_checkpoint_round_trip_is_strict(tmp_path):
+    net = MarkerNet(TINY_MODEL)
+    save_model(tmp_path / "a.pt", net, step=1)
+    back, ck = load_model(tmp_path / "a.pt")
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(back.state_dict()[k], v)
+    assert back.cfg == TINY_MODEL and ck["step"] == 1
+
+
+def test_bad_checkpoints_are_clear_errors(tmp_path):
+    net = MarkerNet(TINY_MODEL)
+    save_model(tmp_path / "good.pt", net)
+    data = (tmp_path / "good.pt").read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_model(tmp_path / "trunc.pt")
+    ck = torch.load(tmp_path / "good.pt", weights_only=True)
+    ck["model"].pop(next(iter(ck["model"])))
+    torch.save(ck, tmp_path / "missing.pt")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_model(tmp_path / "missing.pt")
+    other = dict(ck, model=MarkerNet(dataclasses.replace(TINY_MODEL, feature_dim=24)).state_dict())
+    torch.save(other, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_model(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="no such weights file"):
+        load_model(tmp_path / "nope.pt")
+
+
+def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
+    cfg = TRAIN_PRESETS["tiny"]
+    train(cfg, tmp_path / "full", quiet=True)
+    train(cfg, tmp_path / "split", quiet=True, stop_after=3)
+    train(cfg, tmp_path / "split", quiet=True, resume=True)
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    log = [json.loads(l) for l in (tmp_path / "split" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == list(range(1, cfg.steps + 1))
+    assert (tmp_path / "split" / "curve.png").exists() and (tmp_path / "split" / "config.json").exists()
+    with pytest.raises(FileExistsError):
+        train(cfg, tmp_path / "full", quiet=True)
