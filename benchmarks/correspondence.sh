@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The README's correspondence tables: FlyingMarkers test set (200 pairs, 640x480,
+# photometric "default", seed 1, built-in test pool) and the three Oxford sequences.
+#   METHODS=sift-h,orb-h bash benchmarks/correspondence.sh
+set -euo pipefail
+METHODS=${METHODS:-sift-h,orb-h}
+OUT=${OUT:-data/bench}
+SHARED=${SHARED:-../shared/data}
+mkdir -p "$OUT"
+[ -d "$OUT/fm_test" ] || nm_core synth -o "$OUT/fm_test" --n 200 --seed 1 --size 640x480 \
+    --photometric default --images builtin:test --quiet
+tag=${METHODS//,/_}
+nm_core eval "$OUT/fm_test" --method "$METHODS" --json "$OUT/fm_test.$tag.json" --overwrite --quiet \
+    | tee "$OUT/fm_test.$tag.md"
+if [ -d "$SHARED/oxford" ]; then
+  for s in graf boat bikes; do
+    [ -d "$OUT/oxford_$s" ] || nm_core convert-oxford "$SHARED/oxford/$s" -o "$OUT/oxford_$s"
+    nm_core eval "$OUT/oxford_$s" --method "$METHODS" --json "$OUT/oxford_$s.$tag.json" --overwrite --quiet \
+        | tee "$OUT/oxford_$s.$tag.md"
+  done
+else
+  echo "no $SHARED/oxford: Oxford tables skipped"
+fi

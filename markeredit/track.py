@@ -1,0 +1,59 @@
+"""Per-frame marker tracks and their file formats (JSON records, corner-pin CSV)."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from nm_core.geometry import apply_homography
+
+
+@dataclass(frozen=True)
+class FrameTrack:
+    """The marker in one frame. homography: marker->frame (3, 3) or None when not visible;
+    corners: the marker's outer corners (top-left, top-right, bottom-right, bottom-left)
+    in frame pixels, or None."""
+
+    index: int
+    time: float
+    visible: bool
+    confidence: float
+    homography: list | None
+    corners: list | None
+
+
+def marker_corners(H: np.ndarray, hm: int, wm: int) -> np.ndarray:
+    """The four outer corners ``(4, 2)`` of an ``hm x wm`` marker (pixel edges) through ``H``."""
+    c = np.float64([[0, 0], [wm, 0], [wm, hm], [0, hm]]) - 0.5
+    return apply_homography(H, c)
+
+
+def frame_record(index: int, fps: float, corr, marker_shape) -> FrameTrack:
+    """A FrameTrack from an nm_core Correspondence."""
+    hm, wm = marker_shape[:2]
+    vis = corr.confidence >= 0.5
+    conf = float(corr.confidence[vis].mean()) if vis.any() else 0.0
+    H = corr.homography
+    visible = H is not None and bool(vis.any())
+    return FrameTrack(index, index / fps, visible, round(conf, 4),
+                      H.tolist() if visible else None,
+                      marker_corners(H, hm, wm).round(3).tolist() if visible else None)
+
+
+def tracks_to_json(meta: dict, tracks: list[FrameTrack]) -> str:
+    return json.dumps({**meta, "frames": [asdict(t) for t in tracks]}, indent=1)
+
+
+def tracks_to_csv(tracks: list[FrameTrack]) -> str:
+    """Corner pins, one row per frame: frame, time, visible, then x, y of the corners
+    top-left, top-right, bottom-right, bottom-left (empty where not visible)."""
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(["frame", "time", "visible", "x_tl", "y_tl", "x_tr", "y_tr", "x_br", "y_br", "x_bl", "y_bl"])
+    for t in tracks:
+        pts = [f"{v:.3f}" for c in t.corners for v in c] if t.corners else [""] * 8
+        w.writerow([t.index, f"{t.time:.6f}", int(t.visible), *pts])
+    return out.getvalue()
