@@ -35,7 +35,7 @@ def probe(path: str | os.PathLike) -> VideoInfo:
     gen = imageio_ffmpeg.read_frames(str(p))
     try:
         meta = next(gen)
-    except (RuntimeError, OSError, StopIteration) as e:
+    except (RuntimeError, OSError, StopIteration):
         raise VideoError(f"{p}: not a readable video") from None
     finally:
         gen.close()

@@ -3,12 +3,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict
-from pathlib import Path
 
 import numpy as np
 
@@ -53,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("-o", "--output", required=True, help=".npz with map, confidence, homography")
     m.add_argument("--method", default="sift-h", help=f"one of {', '.join(METHODS)}")
     m.add_argument("--viz", help="also write a picture of the result (.png)")
+    m.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
+    m.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
     m.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
     s = sub.add_parser("synth", help="write a FlyingMarkers pair folder",
@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("folder")
     e.add_argument("--method", type=_methods, default=["sift-h"], help="comma-separated names")
     e.add_argument("--json", help="also write per-pair scores as JSON")
+    e.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
+    e.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
     e.add_argument("--overwrite", action="store_true")
     e.add_argument("--quiet", action="store_true")
 
@@ -97,27 +99,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _new_folder(path: str, overwrite: bool):
-    """A temporary folder beside ``path`` that replaces it on success (see _commit_folder)."""
-    from .outputs import OutputError
-
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"{out}: exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise OutputError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
-    if not out.parent.resolve().is_dir():
-        raise OutputError(f"{out}: folder {out.parent} does not exist")
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
-
-
-def _commit_folder(tmp: Path, path: str) -> None:
-    out = Path(path)
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-
-
 def cmd_match(a) -> int:
     from . import load_matcher
     from .images import load_image, save_image
@@ -128,7 +109,7 @@ def cmd_match(a) -> int:
     check_output(a.output, inputs=(a.marker, a.image), overwrite=a.overwrite)
     if a.viz:
         check_output(a.viz, inputs=(a.marker, a.image), overwrite=a.overwrite)
-    matcher = load_matcher(a.method)
+    matcher = load_matcher(a.method, weights=a.weights, device=a.device)
     t0 = time.perf_counter()
     c = matcher.match(marker, image)
     dt = time.perf_counter() - t0
@@ -148,6 +129,7 @@ def cmd_match(a) -> int:
 def cmd_synth(a) -> int:
     from tqdm import tqdm
 
+    from .outputs import atomic_folder
     from .pairs import write_pair
     from .synth import ImagePool, make_pair
     from .synth.flyingmarkers import config_for
@@ -156,8 +138,7 @@ def cmd_synth(a) -> int:
         raise ValueError("--n must be at least 1")
     cfg = config_for(a.photometric, a.size, a.marker_size)
     pool = ImagePool(a.images)
-    tmp = _new_folder(a.output, a.overwrite)
-    try:
+    with atomic_folder(a.output, overwrite=a.overwrite) as tmp:
         kinds = {}
         for i in tqdm(range(a.n), desc="synth", unit="pair", disable=a.quiet):
             p = make_pair(pool, cfg, a.seed, i)
@@ -167,11 +148,7 @@ def cmd_synth(a) -> int:
         meta = {"seed": a.seed, "n": a.n, "images": a.images, "photometric": a.photometric,
                 "config": asdict(cfg)}
         (tmp / "synth.json").write_text(json.dumps(meta, indent=1, default=list))
-        _commit_folder(tmp, a.output)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    print(f"wrote {a.n} pairs to {a.output} ({', '.join(f'{k} {v}' for k, v in sorted(kinds.items()))})")
+    print(f"wrote {a.n} pair{'s' if a.n > 1 else ''} to {a.output} ({', '.join(f'{k} {v}' for k, v in sorted(kinds.items()))})")
     return 0
 
 
@@ -184,7 +161,7 @@ def cmd_eval(a) -> int:
     pair_dirs(a.folder)  # fail on a bad folder before loading any model
     if a.json:
         check_output(a.json, overwrite=a.overwrite)
-    matchers = [load_matcher(n) for n in a.method]
+    matchers = [load_matcher(n, weights=a.weights, device=a.device) for n in a.method]
     summaries, scores = evaluate(a.folder, matchers, quiet=a.quiet)
     print(f"{a.folder}: {summaries[0].pairs} pairs")
     print(format_table(summaries))
@@ -196,14 +173,10 @@ def cmd_eval(a) -> int:
 
 def cmd_convert_oxford(a) -> int:
     from .datasets import convert_oxford
+    from .outputs import atomic_folder
 
-    tmp = _new_folder(a.output, a.overwrite)
-    try:
+    with atomic_folder(a.output, overwrite=a.overwrite) as tmp:
         n = len(convert_oxford(a.sequence, tmp))
-        _commit_folder(tmp, a.output)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     print(f"wrote {n} pairs to {a.output}")
     return 0
 
@@ -224,7 +197,7 @@ def cmd_train(a) -> int:
         ImagePool(cfg.images)  # a bad folder fails now, not inside a worker
     best = train(cfg, a.output, resume=a.resume, quiet=a.quiet, device=a.device,
                  stop_after=a.stop_after)
-    if int(__import__("os").environ.get("RANK", "0")) == 0:
+    if int(os.environ.get("RANK", "0")) == 0:
         print(f"best validation at step {best.get('step')}: "
               + ", ".join(f"{k} {v:.3f}" for k, v in best.items() if k.startswith("pck")))
     return 0

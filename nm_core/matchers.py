@@ -18,15 +18,26 @@ class Matcher(Protocol):
         ...
 
 
-METHODS = ("sift-h", "orb-h")
+METHODS = ("sift-h", "orb-h", "neural", "neural-only")
 
 
-def load_matcher(name: str = "sift-h", **kwargs) -> Matcher:
-    """Build a matcher by name. Names: ``"sift-h"``, ``"orb-h"``."""
+def load_matcher(name: str = "sift-h", *, weights: str | None = None, device: str = "cpu") -> Matcher:
+    """Build a matcher by name.
+
+    ``"sift-h"``, ``"orb-h"``: keypoints + MAGSAC homography (the paper's SIFT+H baseline).
+    ``"neural"``: MarkerNet, warm-started from SIFT+H where that finds the marker.
+    ``"neural-only"``: MarkerNet alone, no classical start.
+    weights: a MarkerNet checkpoint (default: the weights shipped in the package).
+    """
     from .classical import ORB_H, SIFT_H, KeypointHomographyMatcher
 
     if name == "sift-h":
         return KeypointHomographyMatcher(SIFT_H, name)
     if name == "orb-h":
         return KeypointHomographyMatcher(ORB_H, name)
+    if name in ("neural", "neural-only"):
+        from .neural import NeuralMatcher
+
+        return NeuralMatcher(weights, start="sift-h" if name == "neural" else None,
+                             device=device, name=name)
     raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")

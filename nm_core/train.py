@@ -9,7 +9,6 @@ so a run is deterministic for its seed and resumes exactly from its last checkpo
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 import warnings
@@ -63,7 +62,7 @@ TRAIN_PRESETS = {
                          weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8),
     # For tests: seconds per step.
     "tiny": TrainConfig(model=TINY_MODEL, steps=6, batch=2, val_every=3, val_pairs=4,
-                        ckpt_every=2, workers=0),
+                        ckpt_every=2, workers=0, threads=1),
 }
 
 
@@ -179,7 +178,17 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False, qu
     stop_after: end this invocation after so many steps, with a checkpoint, so that a long
     run can be spread over several sittings with ``resume``.
     """
-    run = Path(run_dir)
+    threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _train(cfg, Path(run_dir), resume, quiet, device, stop_after)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
+           stop_after: int | None) -> dict:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world > 1 and not dist.is_initialized():
@@ -187,8 +196,6 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False, qu
     if device.startswith("cuda") and world > 1:
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
     main = rank == 0
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     if cfg.batch % world:
         raise ValueError(f"batch {cfg.batch} does not split over {world} processes")
     if main:

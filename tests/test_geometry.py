@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from nm_core.geometry import (apply_homography, fit_homography, homography_map, invert_map,
                               pixel_grid, resize_map, sample, scale_matrix, warp_marker)
