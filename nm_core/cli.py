@@ -90,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, help="override the preset's step count")
     t.add_argument("--batch", type=int, help="override the preset's batch size")
     t.add_argument("--images", help="train on this image folder instead of builtin:train")
+    t.add_argument("--sfm", help="posed pairs for L_SED: a COLMAP project (sparse/0 + images/) "
+                   "or a MegaDepth root (scene_info/); default: synthetic posed scenes")
     t.add_argument("--seed", type=int, help="override the preset's seed")
     t.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     t.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after N steps of this run")
@@ -189,7 +191,8 @@ def cmd_train(a) -> int:
     if a.preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown preset {a.preset!r}; choose from {', '.join(TRAIN_PRESETS)}")
     over = {k: v for k, v in (("steps", a.steps), ("batch", a.batch), ("images", a.images),
-                              ("seed", a.seed), ("threads", a.threads)) if v is not None}
+                              ("seed", a.seed), ("threads", a.threads), ("sfm", a.sfm))
+            if v is not None}
     cfg = replace(TRAIN_PRESETS[a.preset], **over)
     if cfg.images != "builtin:train":
         from .synth import ImagePool

@@ -22,7 +22,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from .losses import sequence_l1_loss, visibility_loss
+from .losses import sed_loss, sequence_l1_loss, visibility_loss
 from .model import MODEL_PRESETS, MarkerNet, ModelConfig
 from .model.checkpoint import config_to_dict, load_model, save_model
 from .synth import ImagePool, make_pair
@@ -41,6 +41,10 @@ class TrainConfig:
     gamma: float = 0.8               # L_syn stage weighting
     w_vis: float = 0.5               # visibility loss weight
     p_init: float = 0.5              # share of steps that start from a perturbed homography
+    p_sed: float = 0.2               # share of steps on posed pairs with L_SED (paper's L_all)
+    w_sed: float = 0.1               # L_SED weight (it is in pixels, like L_syn, but noisier)
+    sed_cap: float = 20.0            # robust cap of the SED per pixel, working pixels
+    sfm: str | None = None           # COLMAP project or MegaDepth root; None: synthetic posed pairs
     photometric: tuple[tuple[str, float], ...] = (("none", 0.2), ("default", 0.5), ("harsh", 0.3))
     images: str = "builtin:train"
     seed: int = 0
@@ -61,7 +65,7 @@ TRAIN_PRESETS = {
     "paper": TrainConfig(model=MODEL_PRESETS["paper"], steps=100_000, batch=12, lr=1e-4,
                          weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8),
     # For tests: seconds per step.
-    "tiny": TrainConfig(model=TINY_MODEL, steps=6, batch=2, val_every=3, val_pairs=4,
+    "tiny": TrainConfig(model=TINY_MODEL, steps=6, batch=2, val_every=3, val_pairs=4, p_sed=0.3,
                         ckpt_every=2, workers=0, threads=1),
 }
 
@@ -89,8 +93,64 @@ def perturbed_homography_map(gt: np.ndarray, valid: np.ndarray, rng: np.random.G
     return homography_map(Hj, h, w)
 
 
+def sed_step(cfg: TrainConfig, step: int) -> bool:
+    """Whether training step ``step`` uses posed pairs (L_SED) instead of FlyingMarkers."""
+    return cfg.p_sed > 0 and np.random.default_rng([cfg.seed, step, 3]).random() < cfg.p_sed
+
+
+def _img(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float() / 255.0
+
+
+class PosedSource:
+    """Posed pairs at the working size: from a user's reconstruction, or synthetic."""
+
+    def __init__(self, cfg: TrainConfig, pool: ImagePool):
+        self.cfg, self.pool = cfg, pool
+        self.views, self.pairs = [], []
+        if cfg.sfm:
+            from .sfm import covisible_pairs, read_colmap, read_megadepth
+
+            root = Path(cfg.sfm)
+            if (root / "scene_info").is_dir():
+                self.views, self.pairs = read_megadepth(root)
+            else:
+                model = next((m for m in (root / "sparse" / "0", root / "sparse", root)
+                              if (m / "images.txt").exists() or (m / "images.bin").exists()), root)
+                self.views = read_colmap(model, root / "images" if (root / "images").is_dir() else root)
+                self.pairs = covisible_pairs(self.views)
+            if not self.pairs:
+                raise ValueError(f"{root}: no co-visible image pairs in the reconstruction")
+
+    def __call__(self, rng: np.random.Generator, seed: int, index: int) -> dict[str, torch.Tensor]:
+        from .geometry import scale_matrix
+        from .images import load_image
+        from .losses import fundamental_matrix
+        from .sfm import relative_pose
+        from .synth.posed import make_posed_pair
+
+        h, w = self.cfg.model.work_size
+        if self.pairs:
+            i, j = self.pairs[int(rng.integers(0, len(self.pairs)))]
+            a, b = self.views[i], self.views[j]
+            ims, Ks = [], []
+            for v in (a, b):
+                im = load_image(v.path)
+                S = scale_matrix(w / im.shape[1], h / im.shape[0])
+                ims.append(cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA))
+                Ks.append(S @ v.K)
+            R, t = relative_pose(a, b)
+            img1, img2, K1, K2 = ims[0], ims[1], Ks[0], Ks[1]
+        else:
+            p = make_posed_pair(self.pool, seed, index, (h, w))
+            img1, img2, K1, K2, R, t = p.image1, p.image2, p.K1, p.K2, p.R, p.t
+        F = fundamental_matrix(*(torch.from_numpy(np.asarray(x, np.float64))[None] for x in (K1, K2, R, t)))
+        return {"marker": _img(img1), "image": _img(img2), "F": F[0].float()}
+
+
 class FlyingMarkersStream(Dataset):
-    """Sample ``index`` of an endless FlyingMarkers stream, at the model's working size."""
+    """Sample ``index`` of the training stream at the model's working size: a FlyingMarkers
+    pair, or a posed pair on the steps that ``sed_step`` picks (a batch never mixes them)."""
 
     def __init__(self, cfg: TrainConfig, seed: int):
         self.cfg, self.seed = cfg, seed
@@ -98,18 +158,20 @@ class FlyingMarkersStream(Dataset):
         names, probs = zip(*cfg.photometric)
         self.synth = [config_for(n, cfg.model.work_size) for n in names]
         self.probs = np.array(probs) / sum(probs)
+        self.posed = PosedSource(cfg, self.pool) if cfg.p_sed > 0 else None
 
     def __len__(self):
         return 2**62
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, index, 1])
+        if self.posed is not None and sed_step(self.cfg, index // self.cfg.batch):
+            return self.posed(rng, self.seed, index)
         scfg = self.synth[int(rng.choice(len(self.synth), p=self.probs))]
         p = make_pair(self.pool, scfg, self.seed, index)
         init = perturbed_homography_map(p.map, p.valid, rng, p.marker.shape[:2])
-        img = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float() / 255.0
         gt = np.nan_to_num(p.map, nan=0.0)
-        return {"marker": img(p.marker), "image": img(p.image),
+        return {"marker": _img(p.marker), "image": _img(p.image),
                 "map": torch.from_numpy(gt).permute(2, 0, 1),
                 "valid": torch.from_numpy(p.valid & np.isfinite(p.map).all(-1)),
                 "init": torch.from_numpy(init).permute(2, 0, 1)}
@@ -156,10 +218,13 @@ def plot_curve(log: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [r["step"] for r in log if "loss" in r]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    ax[0].plot(steps, [r["loss"] for r in log if "loss" in r], lw=0.8)
-    ax[0].set(xlabel="step", ylabel="training loss", yscale="log", title="L_syn + visibility")
+    for sed, label in ((False, "L_syn + visibility"), (True, "L_SED (weighted)")):
+        rows = [r for r in log if r.get("sed", False) == sed]
+        if rows:
+            ax[0].plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=0.6, label=label)
+    ax[0].set(xlabel="step", ylabel="training loss", yscale="log", title="training loss")
+    ax[0].legend(fontsize=8)
     val = [r for r in log if "pck3_scratch" in r]
     for k in ("pck3_scratch", "pck3_init", "pck1_init"):
         ax[1].plot([r["step"] for r in val], [r[k] for r in val], marker="o", ms=3, label=k)
@@ -235,7 +300,8 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
     data = DataLoader(FlyingMarkersStream(cfg, cfg.seed), batch_size=per_rank,
                       sampler=IndexRange(step * cfg.batch, end * cfg.batch, rank, world),
                       num_workers=cfg.workers, persistent_workers=cfg.workers > 0)
-    val_ds = FlyingMarkersStream(replace(cfg, photometric=(("default", 1.0),)), cfg.seed + 10_000)
+    val_ds = FlyingMarkersStream(replace(cfg, photometric=(("default", 1.0),), p_sed=0.0),
+                                 cfg.seed + 10_000)
     val = []
     if main:
         items = [val_ds[i] for i in range(cfg.val_pairs)]
@@ -246,10 +312,17 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
     t0, model_steps = time.time(), 0
     for batch in data:
         b = {k: v.to(device) for k, v in batch.items()}
-        use_init = np.random.default_rng([cfg.seed, step, 2]).random() < cfg.p_init
-        out = net(b["marker"], b["image"], b["init"] if use_init else None)
-        loss = sequence_l1_loss(out.maps, b["map"], b["valid"], cfg.gamma)
-        loss = loss + cfg.w_vis * sum(visibility_loss(v, b["valid"]) for v in out.visibility[-1:])
+        if "F" in b:  # posed pair: weak supervision only, from the network alone
+            use_init = False
+            out = net(b["marker"], b["image"])
+            n = len(out.maps)
+            loss = cfg.w_sed * sum(cfg.gamma ** (n - 1 - i) * sed_loss(m, b["F"], cap=cfg.sed_cap)
+                                   for i, m in enumerate(out.maps))
+        else:
+            use_init = np.random.default_rng([cfg.seed, step, 2]).random() < cfg.p_init
+            out = net(b["marker"], b["image"], b["init"] if use_init else None)
+            loss = sequence_l1_loss(out.maps, b["map"], b["valid"], cfg.gamma)
+            loss = loss + cfg.w_vis * visibility_loss(out.visibility[-1], b["valid"])
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss became {loss.item()} at step {step}")
         opt.zero_grad(set_to_none=True)
@@ -265,7 +338,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
             bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{rate:.2f} step/s")
             bar.update(1)
             rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0],
-                   "init": bool(use_init)}
+                   "init": bool(use_init), "sed": "F" in b}
             if step % cfg.val_every == 0 or step == cfg.steps:
                 rec.update(validate(model, val))
                 if rec["score"] > best["score"]:
