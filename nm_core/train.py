@@ -318,11 +318,18 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
             n = len(out.maps)
             loss = cfg.w_sed * sum(cfg.gamma ** (n - 1 - i) * sed_loss(m, b["F"], cap=cfg.sed_cap)
                                    for i, m in enumerate(out.maps))
+            # Without truth, visibility learns the one thing the pair does say: a pixel
+            # whose (epipolar-consistent) match falls outside the other view is not visible.
+            h, w = b["image"].shape[-2:]
+            m = out.maps[-1].detach()
+            in_view = (m[:, 0] >= -0.5) & (m[:, 0] <= w - 0.5) & (m[:, 1] >= -0.5) & (m[:, 1] <= h - 0.5)
+            loss = loss + cfg.w_vis * sum(visibility_loss(out.visibility[i], in_view) for i in (0, -1))
         else:
             use_init = np.random.default_rng([cfg.seed, step, 2]).random() < cfg.p_init
             out = net(b["marker"], b["image"], b["init"] if use_init else None)
             loss = sequence_l1_loss(out.maps, b["map"], b["valid"], cfg.gamma)
-            loss = loss + cfg.w_vis * visibility_loss(out.visibility[-1], b["valid"])
+            # the global match's peak (stage 0) and the last stage both learn visibility
+            loss = loss + cfg.w_vis * sum(visibility_loss(out.visibility[i], b["valid"]) for i in (0, -1))
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss became {loss.item()} at step {step}")
         opt.zero_grad(set_to_none=True)

@@ -1,6 +1,8 @@
 import dataclasses
 import json
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -65,3 +67,22 @@ def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     assert (tmp_path / "split" / "curve.png").exists() and (tmp_path / "split" / "config.json").exists()
     with pytest.raises(FileExistsError):
         train(cfg, tmp_path / "full", quiet=True)
+
+
+def test_two_process_ddp_training_on_cpu(tmp_path):
+    """torchrun with the gloo backend: two ranks share a batch; rank 0 writes the run."""
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                        "--master_port", str(port), "-m", "nm_core", "train", "--preset", "tiny",
+                        "-o", str(tmp_path / "ddp"), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    log = [json.loads(l) for l in (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in log] == list(range(1, TRAIN_PRESETS["tiny"].steps + 1))
+    assert all(np.isfinite(x["loss"]) for x in log)
+    load_model(tmp_path / "ddp" / "last.pt")
