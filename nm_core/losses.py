@@ -22,6 +22,30 @@ def sequence_l1_loss(maps: list[torch.Tensor], gt: torch.Tensor, valid: torch.Te
     return loss
 
 
+def match_loss(logits: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+               image_hw: tuple[int, int]) -> torch.Tensor:
+    """Cross-entropy of the global match (LoFTR-style coarse supervision).
+
+    logits: ``(B, hm*wm, hi*wi)`` for the 1/8 marker cells against the 1/8 image cells;
+    gt ``(B, 2, Hm, Wm)`` truth map in image pixels; valid ``(B, Hm, Wm)``; image_hw the
+    image's ``(H, W)``. The target of a marker cell is the image cell its centre's truth
+    falls in; cells that are mostly invalid or land outside the image are skipped.
+    """
+    B, n, m = logits.shape
+    H, W = image_hw
+    hi, wi = H // 8, W // 8
+    g = F.avg_pool2d(gt * valid.unsqueeze(1), 8) / F.avg_pool2d(valid.unsqueeze(1).float(), 8).clamp_min(1e-6)
+    ok = F.avg_pool2d(valid.unsqueeze(1).float(), 8)[:, 0] > 0.5
+    cx = torch.floor((g[:, 0] + 0.5) / 8).long()
+    cy = torch.floor((g[:, 1] + 0.5) / 8).long()
+    ok &= (cx >= 0) & (cx < wi) & (cy >= 0) & (cy < hi)
+    target = (cy.clamp(0, hi - 1) * wi + cx.clamp(0, wi - 1)).flatten(1)
+    ok = ok.flatten(1)
+    if not ok.any():
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[ok], target[ok])
+
+
 def visibility_loss(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     """Binary cross-entropy of ``(B, 1, H, W)`` logits against ``(B, H, W)`` visibility truth."""
     return F.binary_cross_entropy_with_logits(logits.squeeze(1), visible.float())

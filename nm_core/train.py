@@ -22,7 +22,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from .losses import sed_loss, sequence_l1_loss, visibility_loss
+from .losses import match_loss, sed_loss, sequence_l1_loss, visibility_loss
 from .model import MODEL_PRESETS, MarkerNet, ModelConfig
 from .model.checkpoint import config_to_dict, load_model, save_model
 from .synth import ImagePool, make_pair
@@ -40,6 +40,7 @@ class TrainConfig:
     clip: float = 1.0
     gamma: float = 0.8               # L_syn stage weighting
     w_vis: float = 0.5               # visibility loss weight
+    w_match: float = 1.0             # cross-entropy on the global match (not in the paper)
     p_init: float = 0.5              # share of steps that start from a perturbed homography
     p_sed: float = 0.2               # share of steps on posed pairs with L_SED (paper's L_all)
     w_sed: float = 0.1               # L_SED weight (it is in pixels, like L_syn, but noisier)
@@ -330,6 +331,8 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
             loss = sequence_l1_loss(out.maps, b["map"], b["valid"], cfg.gamma)
             # the global match's peak (stage 0) and the last stage both learn visibility
             loss = loss + cfg.w_vis * sum(visibility_loss(out.visibility[i], b["valid"]) for i in (0, -1))
+            loss = loss + cfg.w_match * match_loss(out.match_logits, b["map"], b["valid"],
+                                                   b["image"].shape[-2:])
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss became {loss.item()} at step {step}")
         opt.zero_grad(set_to_none=True)

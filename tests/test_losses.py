@@ -65,3 +65,16 @@ def test_visibility_loss_prefers_correct_logits():
     good = visibility_loss(torch.tensor([[[[5.0, -5.0]]]]), vis)
     bad = visibility_loss(torch.tensor([[[[-5.0, 5.0]]]]), vis)
     assert good < 0.01 < bad
+
+
+def test_match_loss_targets_the_cell_of_the_truth():
+    from nm_core.losses import match_loss
+    from nm_core.model.network import identity_map
+
+    gt = identity_map(1, 16, 16, (16, 16), "cpu").clone()   # identity: cell k -> cell k
+    valid = torch.ones(1, 16, 16, dtype=torch.bool)
+    right = torch.eye(4).view(1, 4, 4) * 20
+    wrong = torch.eye(4).flip(1).view(1, 4, 4) * 20
+    assert match_loss(right, gt, valid, (16, 16)) < 1e-6 < match_loss(wrong, gt, valid, (16, 16))
+    valid[:] = False
+    assert match_loss(wrong, gt, valid, (16, 16)) == 0

@@ -17,6 +17,7 @@ class ModelConfig:
     corr_levels: int = 4
     corr_radius: int = 3
     iters: int = 8
+    match_temperature: float = 0.1   # softmax temperature of the global match
 
 
 MODEL_PRESETS = {

@@ -50,19 +50,21 @@ class CorrPyramid:
             out.append(s.view(B, hm, wm, -1))
         return torch.cat(out, -1).permute(0, 3, 1, 2).contiguous()
 
-    def global_match(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def global_match(self, temperature: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Soft-argmax over the whole image for every marker feature.
 
-        Returns coords ``(B, 2, hm, wm)`` in 1/8 image pixels and the peak probability
-        ``(B, 1, hm, wm)``, a first visibility cue.
+        Returns coords ``(B, 2, hm, wm)`` in 1/8 image pixels, the peak probability
+        ``(B, 1, hm, wm)`` (a first visibility cue) and the match logits
+        ``(B, hm*wm, hi*wi)`` for the matching loss.
         """
         B, hm, wm = self.shape
         hi, wi = self.volume.shape[-2:]
-        p = torch.softmax(self.volume.flatten(2), -1).view(B, hm * wm, hi, wi)
+        logits = self.volume.flatten(2) / temperature
+        p = torch.softmax(logits, -1).view(B, hm * wm, hi, wi)
         ys = torch.arange(hi, device=p.device, dtype=p.dtype)
         xs = torch.arange(wi, device=p.device, dtype=p.dtype)
         x = (p.sum(2) * xs).sum(-1)
         y = (p.sum(3) * ys).sum(-1)
         peak = p.flatten(2).max(-1).values
         coords = torch.stack([x, y], 1).view(B, 2, hm, wm)
-        return coords, peak.view(B, 1, hm, wm)
+        return coords, peak.view(B, 1, hm, wm), logits

@@ -21,10 +21,12 @@ from .update import UpdateBlock
 @dataclass
 class MarkerNetOutput:
     """maps: one ``(B, 2, H, W)`` map per refinement stage (the global match first, then each
-    iteration), in working-image pixels; visibility: matching ``(B, 1, H, W)`` logits."""
+    iteration), in working-image pixels; visibility: matching ``(B, 1, H, W)`` logits;
+    match_logits: ``(B, H/8 * W/8, Hi/8 * Wi/8)`` global-match logits of every marker cell."""
 
     maps: list[torch.Tensor]
     visibility: list[torch.Tensor]
+    match_logits: torch.Tensor
 
 
 def identity_map(b: int, h: int, w: int, image_hw: tuple[int, int], device) -> torch.Tensor:
@@ -80,7 +82,7 @@ class MarkerNet(nn.Module):
 
         ident = identity_map(B, Hm, Wm, (Hi, Wi), marker.device)
         ident8 = to_eighth(ident)
-        coords8, peak = corr.global_match()
+        coords8, peak, logits = corr.global_match(cfg.match_temperature)
         if init is None:
             ref = ident
             ref8 = ident8
@@ -102,4 +104,4 @@ class MarkerNet(nn.Module):
             up = convex_upsample(torch.cat([coords8 - ref8, v], 1), mask)
             maps.append(ref + 8 * up[:, :2])
             vis.append(up[:, 2:])
-        return MarkerNetOutput(maps, vis)
+        return MarkerNetOutput(maps, vis, logits)
