@@ -1,25 +1,173 @@
-"""Library entry points of markeredit; the CLI only parses arguments and reports."""
+"""Library entry points of markeredit; the CLI only parses arguments and reports.
+
+Every function streams: frames are decoded, processed and encoded one at a time.
+"""
 from __future__ import annotations
 
 import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterator
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
-from .track import FrameTrack, frame_record
-from .video import VideoInfo, probe, read_frames
+from .composite import Layer, composite, fit_ad
+from .track import FrameTrack, marker_corners
+from .tracker import MarkerTracker, TrackerConfig, TrackState
+from .video import VideoError, atomic_video, probe, read_frames
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a command did: frames processed and the frames where the marker was seen."""
+
+    frames: int
+    visible: int
+
+
+def _record(state: TrackState, fps: float, marker_hw) -> FrameTrack:
+    if not state.visible:
+        return FrameTrack(state.index, state.index / fps, False, round(state.mean_confidence, 4), None, None)
+    hm, wm = marker_hw
+    return FrameTrack(state.index, state.index / fps, True, round(state.mean_confidence, 4),
+                      state.homography.tolist(), marker_corners(state.homography, hm, wm).round(3).tolist())
 
 
 def track_video(video: str | os.PathLike, marker: np.ndarray, matcher,
-                progress: bool = True) -> Iterator[FrameTrack]:
-    """Yield one FrameTrack per frame of ``video``, streaming (one frame in memory).
+                config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[FrameTrack]:
+    """Yield one FrameTrack per frame of ``video`` (one frame in memory at a time)."""
+    info = probe(video)
+    tracker = MarkerTracker(matcher, marker, info.fps, config)
+    for frame in tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress):
+        yield _record(tracker.update(frame), info.fps, marker.shape[:2])
 
-    Each frame is matched on its own by ``matcher`` (an nm_core Matcher).
+
+def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, output: str | os.PathLike,
+              matcher, fit: str = "stretch", planar: bool = False, crf: int = 18, overwrite: bool = False,
+              config: TrackerConfig = TrackerConfig(), progress: bool = True,
+              inputs: tuple = ()) -> RunSummary:
+    """Replace the marker by the ad in every frame where it is visible; other frames pass
+    through untouched. The output keeps the size, rate, frame count and audio of the input."""
+    info = probe(video)
+    layer = fit_ad(ad, *marker.shape[:2], fit)
+    tracker = MarkerTracker(matcher, marker, info.fps, config)
+    seen = n = 0
+    with atomic_video(output, info, inputs=(video, *inputs), overwrite=overwrite, crf=crf) as w:
+        for frame in tqdm(read_frames(video), total=info.frames, desc="insert-ad", unit="frame",
+                          disable=not progress):
+            s = tracker.update(frame)
+            seen += s.visible
+            n += 1
+            w.write(composite(frame, layer, s, planar))
+    return RunSummary(n, seen)
+
+
+def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | None = None,
+               threshold: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """What the user drew on the keyframe: ``(rgb (H, W, 3), alpha (H, W) float32)``.
+
+    With an RGBA layer its alpha is used; otherwise the pixels that differ from the keyframe
+    by more than ``threshold`` (any channel), cleaned of compression specks and feathered.
     """
-    from tqdm import tqdm
+    if edit.shape != keyframe.shape:
+        raise ValueError(f"the edit is {edit.shape[1]}x{edit.shape[0]} but the keyframe is "
+                         f"{keyframe.shape[1]}x{keyframe.shape[0]}")
+    if edit_alpha is not None:
+        return edit, edit_alpha.astype(np.float32)
+    diff = np.abs(edit.astype(np.int16) - keyframe.astype(np.int16)).max(-1) > threshold
+    mask = cv2.morphologyEx(diff.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    alpha = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 0.8)
+    return edit, np.clip(alpha * 1.5, 0, 1)
 
-    info: VideoInfo = probe(video)
-    frames = read_frames(video)
-    for i, frame in enumerate(tqdm(frames, total=info.frames, desc="track", unit="frame",
-                                   disable=not progress)):
-        yield frame_record(i, info.fps, matcher.match(marker, frame), marker.shape)
+
+def default_region(alpha: np.ndarray, margin: float = 0.6, min_side: int = 96) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)``: the edit's bounding box grown by ``margin`` of its size on every side
+    (at least ``min_side`` pixels), clipped to the frame: enough surface around the edit to
+    track."""
+    ys, xs = np.nonzero(alpha > 0.05)
+    if len(xs) == 0:
+        raise ValueError("the edit does not change the keyframe (nothing to propagate)")
+    H, W = alpha.shape
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    w = min(max((x1 - x0) * (1 + 2 * margin), min_side), W)
+    h = min(max((y1 - y0) * (1 + 2 * margin), min_side), H)
+    x = int(np.clip(round(cx - w / 2), 0, W - w))
+    y = int(np.clip(round(cy - h / 2), 0, H - h))
+    return x, y, int(w), int(h)
+
+
+def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathLike, matcher,
+              keyframe: int = 0, edit_alpha: np.ndarray | None = None,
+              region: tuple[int, int, int, int] | None = None, planar: bool = False, crf: int = 18,
+              overwrite: bool = False, config: TrackerConfig = TrackerConfig(), progress: bool = True,
+              inputs: tuple = ()) -> RunSummary:
+    """Carry an edit drawn on frame ``keyframe`` to every other frame, following the surface.
+
+    Tracking runs forward from the keyframe and backward from it. The backward pass reads
+    its frames from a temporary file on disk (a memory map), never from memory, then the
+    output is encoded in order in a second decoding pass.
+    """
+    info = probe(video)
+    if not 0 <= keyframe < info.frames:
+        raise VideoError(f"{video}: keyframe {keyframe} is outside its {info.frames} frames")
+    H, W = info.height, info.width
+    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp:
+        before = None
+        key = None
+        if keyframe > 0:
+            before = np.lib.format.open_memmap(Path(tmp) / "before.npy", mode="w+", dtype=np.uint8,
+                                               shape=(keyframe, H, W, 3))
+        for i, frame in enumerate(read_frames(video)):
+            if i < keyframe:
+                before[i] = frame
+            else:
+                key = frame.copy()
+                break
+        if key is None:
+            raise VideoError(f"{video}: could not decode frame {keyframe}")
+        rgb, alpha = edit_layer(edit, key, edit_alpha)
+        x, y, w, h = region or default_region(alpha)
+        if w < 8 or h < 8 or x < 0 or y < 0 or x + w > W or y + h > H:
+            raise ValueError(f"region {x},{y},{w},{h} is not inside the {W}x{H} frame")
+        marker = np.ascontiguousarray(key[y:y + h, x:x + w])
+        layer = Layer(np.ascontiguousarray(rgb[y:y + h, x:x + w]), np.ascontiguousarray(alpha[y:y + h, x:x + w]))
+        bar = tqdm(total=info.frames + keyframe, desc="propagate", unit="frame", disable=not progress)
+        # Backward: keyframe-1 .. 0, states kept on disk by their homography and map.
+        back_states: dict[int, TrackState] = {}
+        if keyframe > 0:
+            maps = np.lib.format.open_memmap(Path(tmp) / "maps.npy", mode="w+", dtype=np.float32,
+                                             shape=(keyframe, h, w, 2))
+            tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
+            tracker.update(key)
+            for i in range(keyframe - 1, -1, -1):
+                s = tracker.update(np.asarray(before[i]))
+                if s.visible:
+                    maps[i] = s.map
+                back_states[i] = TrackState(i, None, None, s.homography, s.visible, s.alpha,
+                                            s.mean_confidence, s.reacquired)
+                bar.update(1)
+        # Forward, encoding every frame in order.
+        tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
+        seen = n = 0
+        with atomic_video(output, info, inputs=(video, *inputs), overwrite=overwrite, crf=crf) as wr:
+            for i, frame in enumerate(read_frames(video)):
+                if i < keyframe:
+                    b = back_states[i]
+                    s = TrackState(i, np.asarray(maps[i]) if b.visible else None, None, b.homography,
+                                   b.visible, b.alpha, b.mean_confidence, b.reacquired)
+                else:
+                    s = tracker.update(frame)
+                    if i == keyframe:  # the keyframe itself gets the edit exactly as drawn
+                        s = TrackState(i, None, None, np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]),
+                                       True, 1.0, 1.0, False)
+                seen += s.visible
+                n += 1
+                wr.write(composite(frame, layer, s, planar or i == keyframe))
+                bar.update(1)
+        bar.close()
+    return RunSummary(n, seen)

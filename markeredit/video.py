@@ -1,8 +1,12 @@
 """Streaming video input through the ffmpeg that imageio-ffmpeg bundles: one frame at a time."""
 from __future__ import annotations
 
+import contextlib
 import os
+import re
+import subprocess
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
@@ -21,6 +25,23 @@ class VideoInfo:
     fps: float
     duration: float
     frames: int          # as counted by ffmpeg (exact: it decodes the stream once)
+    audio: bool          # whether the file has an audio stream
+
+    @property
+    def rate(self) -> Fraction:
+        """The frame rate as a fraction, NTSC rates snapped to their exact value."""
+        for num, den in ((24000, 1001), (30000, 1001), (60000, 1001)):
+            if abs(self.fps - num / den) < 2e-3:
+                return Fraction(num, den)
+        return Fraction(self.fps).limit_denominator(1001)
+
+
+def _has_audio(path: str) -> bool:
+    import imageio_ffmpeg
+
+    r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", path],
+                       capture_output=True, text=True, errors="replace")
+    return re.search(r"Stream #\S+.*: Audio:", r.stderr) is not None
 
 
 def probe(path: str | os.PathLike) -> VideoInfo:
@@ -46,7 +67,8 @@ def probe(path: str | os.PathLike) -> VideoInfo:
     if n == 0:
         raise VideoError(f"{p}: video has no frames")
     w, h = meta["size"]
-    return VideoInfo(str(p), int(w), int(h), float(meta["fps"]), float(meta.get("duration") or 0), int(n))
+    return VideoInfo(str(p), int(w), int(h), float(meta["fps"]), float(meta.get("duration") or 0),
+                     int(n), _has_audio(str(p)))
 
 
 def read_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
@@ -66,3 +88,48 @@ def read_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
         raise VideoError(f"{path}: decoding failed ({str(e).splitlines()[0]})") from None
     finally:
         gen.close()
+
+
+class VideoWriter:
+    """Encode frames one at a time into ``path`` (H.264 by default), copying the audio track
+    of ``audio_from`` unchanged. Use ``atomic_video`` for the safe-output behaviour."""
+
+    def __init__(self, path: str | os.PathLike, width: int, height: int, rate: Fraction,
+                 audio_from: str | None = None, crf: int = 18, codec: str = "libx264"):
+        import imageio_ffmpeg
+
+        # 4:2:0 needs even sides; odd sizes keep their exact size with 4:4:4 instead.
+        pix = "yuv420p" if width % 2 == 0 and height % 2 == 0 else "yuv444p"
+        self._gen = imageio_ffmpeg.write_frames(
+            str(path), (width, height), fps=rate, codec=codec, pix_fmt_out=pix, quality=None,
+            macro_block_size=1, ffmpeg_log_level="error", output_params=["-crf", str(crf)],
+            audio_path=audio_from, audio_codec="copy" if audio_from else None)
+        self._gen.send(None)
+        self.size = (height, width)
+        self.frames = 0
+
+    def write(self, frame: np.ndarray) -> None:
+        """Append one uint8 RGB frame ``(H, W, 3)``."""
+        if frame.shape[:2] != self.size:
+            raise ValueError(f"frame of size {frame.shape[:2]} does not match the video {self.size}")
+        self._gen.send(np.ascontiguousarray(frame, dtype=np.uint8))
+        self.frames += 1
+
+    def close(self) -> None:
+        self._gen.close()
+
+
+@contextlib.contextmanager
+def atomic_video(path: str | os.PathLike, like: VideoInfo, *, inputs: tuple = (), overwrite: bool = False,
+                 crf: int = 18) -> Iterator[VideoWriter]:
+    """A VideoWriter with the size, rate and audio of ``like``, writing to a temporary file
+    beside ``path`` that replaces it only when every frame was written."""
+    from nm_core.outputs import atomic_output
+
+    with atomic_output(path, inputs=inputs, overwrite=overwrite) as tmp:
+        w = VideoWriter(tmp, like.width, like.height, like.rate,
+                        audio_from=like.path if like.audio else None, crf=crf)
+        try:
+            yield w
+        finally:
+            w.close()

@@ -60,6 +60,22 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     return to_rgb8(img)
 
 
+def load_layer(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read an image as ``(rgb uint8 (H, W, 3), alpha float32 (H, W) in [0, 1] or None)``;
+    alpha is returned only for images that carry one."""
+    p = Path(path)
+    if not p.is_file():
+        raise ImageError(f"{p}: no such file")
+    img = cv2.imdecode(np.fromfile(p, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if p.stat().st_size else None
+    if img is None:
+        raise ImageError(f"{p}: not a readable image")
+    if img.ndim == 3 and img.shape[2] == 4:
+        a = img[..., 3].astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0)
+        rgb = to_rgb8(cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB))
+        return rgb, a
+    return load_image(p), None
+
+
 def save_image(path: str | os.PathLike, img: np.ndarray) -> None:
     """Write a uint8 RGB ``(H, W, 3)`` or gray ``(H, W)`` image; the format follows the suffix."""
     p = Path(path)

@@ -40,7 +40,12 @@ class NeuralMatcher:
                  name: str = "neural"):
         from .model.checkpoint import load_model
 
+        from .model.checkpoint import CheckpointError
+
         self.device = torch.device(device)
+        if weights is None and not default_weights().is_file():
+            raise CheckpointError("this install ships no MarkerNet weights yet: train a model with "
+                                  "`nm_core train` and pass its best.pt as weights")
         self.model, _ = load_model(weights or default_weights(), map_location=self.device)
         self.model.to(self.device)
         self.iters = iters or self.model.cfg.iters

@@ -1,5 +1,6 @@
 import csv
 import json
+import subprocess
 
 import cv2
 import imageio_ffmpeg
@@ -16,23 +17,39 @@ def shifted(t: int) -> np.ndarray:
     return np.array([[0.5, 0.02, 40.0 + 3 * t], [-0.02, 0.5, 30.0 + t], [0, 0, 1.0]])
 
 
+def render(picture: np.ndarray, bg: np.ndarray, t: int) -> np.ndarray:
+    """The picture filmed at pose t: rendered at 4x and area-averaged, as a camera would."""
+    from nm_core.geometry import scale_matrix
+
+    H4 = scale_matrix(4, 4) @ shifted(t)
+    warped = cv2.warpPerspective(picture, H4, (1280, 960), flags=cv2.INTER_LINEAR).astype(np.float32)
+    cover = cv2.warpPerspective(np.ones(picture.shape[:2], np.float32), H4, (1280, 960))
+    warped = cv2.resize(warped, (320, 240), interpolation=cv2.INTER_AREA)
+    a = cv2.resize(cover, (320, 240), interpolation=cv2.INTER_AREA)[..., None]
+    return np.clip(bg * (1 - a) + warped + 0.5, 0, 255).astype(np.uint8)
+
+
+BG = cv2.GaussianBlur(make_poster(np.random.default_rng(1), 240, 320), (0, 0), 5)
+
+
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
-    """A 12-frame 320x240 video of a poster sliding over a static background."""
+    """A 12-frame 320x240 video (10 fps, with a sound track) of a poster sliding over a
+    static background, the poster, and an ad for it."""
     d = tmp_path_factory.mktemp("clip")
-    rng = np.random.default_rng(0)
-    marker = make_poster(rng, 240, 320)
-    bg = cv2.GaussianBlur(make_poster(np.random.default_rng(1), 240, 320), (0, 0), 5)
+    marker = make_poster(np.random.default_rng(0), 240, 320)
     save_image(d / "marker.png", marker)
-    w = imageio_ffmpeg.write_frames(str(d / "clip.mp4"), (320, 240), fps=10, quality=9,
-                                    macro_block_size=1, ffmpeg_log_level="error")
+    save_image(d / "ad.png", cv2.GaussianBlur(make_poster(np.random.default_rng(5), 240, 320), (0, 0), 2))
+    ff = imageio_ffmpeg.get_ffmpeg_exe()
+    subprocess.run([ff, "-y", "-loglevel", "error", "-f", "lavfi", "-i", "sine=frequency=440:duration=1.2",
+                    "-c:a", "aac", str(d / "tone.m4a")], check=True)
+    w = imageio_ffmpeg.write_frames(str(d / "clip.mp4"), (320, 240), fps=10, quality=None,
+                                    output_params=["-crf", "10"], macro_block_size=1,
+                                    ffmpeg_log_level="error", audio_path=str(d / "tone.m4a"),
+                                    audio_codec="copy")
     w.send(None)
     for t in range(12):
-        warped = cv2.warpPerspective(marker, shifted(t), (320, 240))
-        mask = cv2.warpPerspective(np.ones((240, 320), np.uint8), shifted(t), (320, 240)) > 0
-        frame = bg.copy()
-        frame[mask] = warped[mask]
-        w.send(np.ascontiguousarray(frame))
+        w.send(np.ascontiguousarray(render(marker, BG, t)))
     w.close()
     return d
 
@@ -75,3 +92,53 @@ def test_track_bad_inputs(clip, tmp_path):
                                "-o", clip / "clip.mp4", "--overwrite"), "same file as the input")
     assert (clip / "clip.mp4").read_bytes() == before
     assert not (tmp_path / "t.json").exists()
+
+
+def test_insert_ad_keeps_the_video_and_lands_where_the_truth_says(clip, tmp_path):
+    from markeredit.video import probe, read_frames
+    from nm_core.images import load_image
+    from nm_core.metrics import masked_psnr
+
+    out = tmp_path / "ad.mp4"
+    r = run_cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+                "--ad", clip / "ad.png", "-o", out, "--crf", 0, "--quiet")
+    assert r.returncode == 0, r.stderr
+    src, dst = probe(clip / "clip.mp4"), probe(out)
+    assert (dst.width, dst.height, dst.frames, dst.rate) == (src.width, src.height, src.frames, src.rate)
+    assert dst.audio
+    ad = load_image(clip / "ad.png")
+    for t, frame in enumerate(read_frames(out)):
+        twin = render(ad, BG, t)
+        inner = cv2.erode(cv2.warpPerspective(np.ones((240, 320), np.uint8), shifted(t), (320, 240)),
+                          np.ones((5, 5), np.uint8)).astype(bool)
+        # Luma only: --crf 0 keeps it lossless while 4:2:0 chroma would dominate the score.
+        # On this sharp content a 1-px misplacement of the ad scores about 32 dB.
+        y = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
+        assert masked_psnr(y(frame), y(twin), inner) > 30, t
+
+
+def test_propagate_carries_a_mark_to_the_right_place(clip, tmp_path):
+    from markeredit.video import probe, read_frames
+
+    frames = list(read_frames(clip / "clip.mp4"))
+    key = 4
+    edit = frames[key].copy()
+    # a mark on the poster at marker pixel (150, 100)
+    px, py = np.round(marker_corners_point(shifted(key), 150, 100)).astype(int)
+    cv2.circle(edit, (px, py), 6, (255, 0, 0), -1)
+    save_image(tmp_path / "edit.png", edit)
+    out = tmp_path / "prop.mp4"
+    r = run_cli("markeredit", "propagate", clip / "clip.mp4", "--marker", tmp_path / "edit.png",
+                "--keyframe", key, "-o", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert probe(out).frames == 12
+    for t, frame in enumerate(read_frames(out)):
+        x, y = np.round(marker_corners_point(shifted(t), 150, 100)).astype(int)
+        patch = frame[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3).mean(0)
+        assert patch[0] > 200 and patch[1] < 60 and patch[2] < 60, (t, patch)
+
+
+def marker_corners_point(H, x, y):
+    from nm_core.geometry import apply_homography
+
+    return apply_homography(H, np.array([[x, y]], float))[0]

@@ -1,0 +1,136 @@
+"""Rendering a layer that lives in marker coordinates into a frame.
+
+A *layer* is an RGB picture ``(Hm, Wm, 3)`` with an alpha ``(Hm, Wm)`` in [0, 1], on the
+marker's pixel grid: the ad fitted into the marker's rectangle, or a propagated edit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample
+
+from .tracker import TrackState
+from .track import marker_corners
+
+FITS = ("stretch", "contain", "cover")
+
+
+@dataclass(frozen=True)
+class Layer:
+    """rgb ``(Hm, Wm, 3)`` uint8, alpha ``(Hm, Wm)`` float32 in [0, 1]."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+
+
+def fit_ad(ad: np.ndarray, hm: int, wm: int, fit: str = "stretch") -> Layer:
+    """The ad fitted into an ``hm x wm`` marker rectangle.
+
+    stretch: fills it, aspect ignored; contain: the whole ad fits inside (the marker shows
+    in the bars); cover: fills it, the ad's overflow cropped.
+    """
+    if fit not in FITS:
+        raise ValueError(f"unknown fit {fit!r}; choose from {', '.join(FITS)}")
+    ha, wa = ad.shape[:2]
+    if fit == "stretch":
+        interp = cv2.INTER_AREA if ha > hm else cv2.INTER_CUBIC
+        return Layer(cv2.resize(ad, (wm, hm), interpolation=interp), np.ones((hm, wm), np.float32))
+    s = (min if fit == "contain" else max)(wm / wa, hm / ha)
+    # The ad's pixel grid mapped centred into the marker's.
+    A = np.array([[s, 0, (wm - wa * s) / 2 + 0.5 * s - 0.5], [0, s, (hm - ha * s) / 2 + 0.5 * s - 0.5]])
+    src = ad if s >= 1 else cv2.GaussianBlur(ad, (0, 0), 0.5 * np.sqrt(1 / s ** 2 - 1))
+    rgb = cv2.warpAffine(src, A, (wm, hm), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    alpha = cv2.warpAffine(np.ones((ha, wa), np.float32), A, (wm, hm), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return Layer(rgb, alpha)
+
+
+def _roi(state: TrackState, hm: int, wm: int, H: int, W: int, pad: int = 4):
+    """The frame rectangle ``(x0, y0, x1, y1)`` that the marker can cover, or None."""
+    if state.map is not None:
+        pts = state.map[::4, ::4].reshape(-1, 2)
+        pts = np.concatenate([pts, state.map[-1, :], state.map[:, -1]])
+    else:
+        pts = marker_corners(state.homography, hm, wm)
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        return None
+    x0, y0 = np.floor(pts.min(0)).astype(int) - pad
+    x1, y1 = np.ceil(pts.max(0)).astype(int) + pad
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    return None if x0 >= x1 or y0 >= y1 else (x0, y0, x1, y1)
+
+
+def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple[int, int],
+                  planar: bool) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """For the frame pixels the marker covers: their marker coordinates.
+
+    Returns ``(roi, coords (y1-y0, x1-x0, 2))`` with NaN where the marker is absent, or None.
+    planar: use the homography only, ignoring the dense map's bends.
+    """
+    hm, wm = marker_hw
+    H, W = frame_hw
+    roi = _roi(state, hm, wm, H, W) if not planar else _roi(
+        TrackState(state.index, None, None, state.homography, True, 1, 1, False), hm, wm, H, W)
+    if roi is None:
+        return None
+    x0, y0, x1, y1 = roi
+    if planar:
+        q = pixel_grid(y1 - y0, x1 - x0) + [x0, y0]
+        p = apply_homography(np.linalg.inv(state.homography), q).astype(np.float32)
+        p[~inside(p, hm, wm)] = np.nan
+    else:
+        # Shift the map into the ROI's frame so that only the ROI is inverted.
+        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+        p = invert_map(state.map - np.float32([x0, y0]), (y1 - y0, x1 - x0),
+                       init_h=shift @ state.homography)
+    return roi, p
+
+
+def prefilter(img: np.ndarray, scale: float) -> np.ndarray:
+    """Blur a picture that will be shrunk by ``scale`` (< 1) just enough not to alias.
+
+    A continuous blur, not mip levels: levels would pop from frame to frame as the marker's
+    size crosses a power of two.
+    """
+    if scale >= 1:
+        return img
+    sigma = round(0.5 * float(np.sqrt(1 / scale ** 2 - 1)), 2)  # rounded: reusable across frames
+    return cv2.GaussianBlur(img, (0, 0), sigma) if sigma >= 0.05 else img
+
+
+def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
+              edge_px: float = 1.0) -> np.ndarray:
+    """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
+
+    Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
+    feathered over about ``edge_px`` frame pixels.
+    """
+    if not state.visible or state.alpha <= 0:
+        return frame
+    hm, wm = layer.alpha.shape
+    got = marker_coords(state, (hm, wm), frame.shape[:2], planar)
+    if got is None:
+        return frame
+    (x0, y0, x1, y1), p = got
+    # marker pixels per frame pixel, from the homography at the marker's centre
+    c = np.array([[wm / 2, hm / 2], [wm / 2 + 1, hm / 2], [wm / 2, hm / 2 + 1]])
+    f = apply_homography(state.homography, c)
+    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
+    scale = np.sqrt(abs(ax * by - ay * bx))
+    col = sample(prefilter(layer.rgb, scale), p).astype(np.float32)
+    a = sample(layer.alpha.astype(np.float32), p)
+    # Feather the outline: distance to the marker's border in frame pixels.
+    border = np.minimum.reduce([p[..., 0] + 0.5, wm - 0.5 - p[..., 0], p[..., 1] + 0.5, hm - 0.5 - p[..., 1]])
+    feather = np.clip(np.nan_to_num(border, nan=0.0) * scale / max(edge_px, 1e-6), 0, 1)
+    a = a * feather
+    if state.confidence is not None and not planar:
+        a = a * np.clip(sample(state.confidence.astype(np.float32), p) * 2 - 0.5, 0, 1)
+    a = (a * state.alpha)[..., None]
+    out = frame.copy()
+    roi = out[y0:y1, x0:x1].astype(np.float32)
+    out[y0:y1, x0:x1] = np.clip(roi * (1 - a) + col * a + 0.5, 0, 255).astype(np.uint8)
+    return out
