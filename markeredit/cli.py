@@ -30,6 +30,7 @@ def _common(p: argparse.ArgumentParser, default_method: str) -> None:
 def _video_out(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crf", type=int, default=18, help="H.264 quality, 0 (lossless) to 51 (default 18)")
     p.add_argument("--planar", action="store_true", help="follow the homography only, not bends")
+    p.add_argument("--debug", help="also write a debug video: tracked outline, confidence, frame number")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -125,9 +126,9 @@ def cmd_insert_ad(a) -> int:
 
     marker, ad = load_image(a.marker), load_image(a.ad)
     probe(a.video)
-    _check_outputs(a, a.output)
+    _check_outputs(a, a.output, a.debug)
     r = insert_ad(a.video, marker, ad, a.output, _matcher(a), fit=a.fit, planar=a.planar, crf=a.crf,
-                  overwrite=a.overwrite, progress=not a.quiet, inputs=(a.marker, a.ad))
+                  overwrite=a.overwrite, progress=not a.quiet, inputs=(a.marker, a.ad), debug=a.debug)
     print(f"{a.video}: ad inserted in {r.visible} of {r.frames} frames -> {a.output}")
     return _report_unseen(a, r.visible)
 
@@ -140,10 +141,10 @@ def cmd_propagate(a) -> int:
 
     rgb, alpha = load_layer(a.marker)
     probe(a.video)
-    _check_outputs(a, a.output)
+    _check_outputs(a, a.output, a.debug)
     r = propagate(a.video, rgb, a.output, _matcher(a), keyframe=a.keyframe, edit_alpha=alpha,
                   region=a.region, planar=a.planar, crf=a.crf, overwrite=a.overwrite,
-                  progress=not a.quiet, inputs=(a.marker,))
+                  progress=not a.quiet, inputs=(a.marker,), debug=a.debug)
     print(f"{a.video}: edit carried to {r.visible} of {r.frames} frames -> {a.output}")
     return _report_unseen(a, r.visible)
 

@@ -14,7 +14,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .composite import Layer, composite, fit_ad
+import contextlib
+
+from .composite import Layer, composite, debug_frame, fit_ad
 from .track import FrameTrack, marker_corners
 from .tracker import MarkerTracker, TrackerConfig, TrackState
 from .video import VideoError, atomic_video, probe, read_frames
@@ -45,23 +47,35 @@ def track_video(video: str | os.PathLike, marker: np.ndarray, matcher,
         yield _record(tracker.update(frame), info.fps, marker.shape[:2])
 
 
+def _debug_writer(debug, info, inputs, overwrite, crf):
+    """An atomic_video for the debug view, or a null context when none is asked for."""
+    if debug is None:
+        return contextlib.nullcontext(None)
+    return atomic_video(debug, info, inputs=inputs, overwrite=overwrite, crf=crf)
+
+
 def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, output: str | os.PathLike,
               matcher, fit: str = "stretch", planar: bool = False, crf: int = 18, overwrite: bool = False,
               config: TrackerConfig = TrackerConfig(), progress: bool = True,
-              inputs: tuple = ()) -> RunSummary:
+              inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
     """Replace the marker by the ad in every frame where it is visible; other frames pass
-    through untouched. The output keeps the size, rate, frame count and audio of the input."""
+    through untouched. The output keeps the size, rate, frame count and audio of the input.
+    debug: also write the debug view (see composite.debug_frame) to this video."""
     info = probe(video)
     layer = fit_ad(ad, *marker.shape[:2], fit)
     tracker = MarkerTracker(matcher, marker, info.fps, config)
     seen = n = 0
-    with atomic_video(output, info, inputs=(video, *inputs), overwrite=overwrite, crf=crf) as w:
+    ins = (video, *inputs)
+    with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as w, \
+            _debug_writer(debug, info, ins, overwrite, crf) as dbg:
         for frame in tqdm(read_frames(video), total=info.frames, desc="insert-ad", unit="frame",
                           disable=not progress):
             s = tracker.update(frame)
             seen += s.visible
             n += 1
             w.write(composite(frame, layer, s, planar))
+            if dbg is not None:
+                dbg.write(debug_frame(frame, s, marker.shape[:2], planar))
     return RunSummary(n, seen)
 
 
@@ -105,7 +119,7 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
               keyframe: int = 0, edit_alpha: np.ndarray | None = None,
               region: tuple[int, int, int, int] | None = None, planar: bool = False, crf: int = 18,
               overwrite: bool = False, config: TrackerConfig = TrackerConfig(), progress: bool = True,
-              inputs: tuple = ()) -> RunSummary:
+              inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
     """Carry an edit drawn on frame ``keyframe`` to every other frame, following the surface.
 
     Tracking runs forward from the keyframe and backward from it. The backward pass reads
@@ -154,7 +168,9 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
         # Forward, encoding every frame in order.
         tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
         seen = n = 0
-        with atomic_video(output, info, inputs=(video, *inputs), overwrite=overwrite, crf=crf) as wr:
+        ins = (video, *inputs)
+        with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as wr, \
+                _debug_writer(debug, info, ins, overwrite, crf) as dbg:
             for i, frame in enumerate(read_frames(video)):
                 if i < keyframe:
                     b = back_states[i]
@@ -168,6 +184,8 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
                 seen += s.visible
                 n += 1
                 wr.write(composite(frame, layer, s, planar or i == keyframe))
+                if dbg is not None:
+                    dbg.write(debug_frame(frame, s, (h, w), planar or i == keyframe))
                 bar.update(1)
         bar.close()
     return RunSummary(n, seen)

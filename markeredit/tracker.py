@@ -116,13 +116,14 @@ class MarkerTracker:
     def update(self, frame: np.ndarray) -> TrackState:
         """Track the marker into the next frame."""
         self.index += 1
-        reacquired = True
+        # re-acquisition: the marker was lost in the last frame, or the warm start failed
+        reacquired = self.prev is None
         c = None
         if self.warm and self.prev is not None:
             c = self.matcher.match(self.marker, frame, init=self.prev.map)
             seen, mean = self._seen(c)
             reacquired = not (seen and mean >= self.cfg.reacquire_below)
-        if reacquired:
+        if c is None or reacquired:
             c = self.matcher.match(self.marker, frame)
         seen, mean = self._seen(c)
         if not seen:

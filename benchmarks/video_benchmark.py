@@ -1,0 +1,218 @@
+"""Video benchmark with ground truth: insert-ad and track against a per-frame SIFT+H paste.
+
+Renders test videos from real photos (scikit-image's bundled samples): a poster moving in
+perspective over a panning background, in three variants (planar; strong lighting change over
+time and across the poster; bending), each with a ground-truth twin in which the poster is
+already replaced by the ad (same pose, bend, lighting and noise). Then runs `markeredit
+insert-ad` and `markeredit track` and reports, beside a per-frame SIFT+H paste (what an OpenCV
+user would write) run on the same videos:
+
+  PSNR against the twin over the poster region (luma and RGB), corner RMSE of the track,
+  jitter (RMS of the second difference of the corner error over time), lost frames while the
+  poster is in view, and frames per second.
+
+    python benchmarks/video_benchmark.py [--frames 60] [--method sift-h] [--out data/video_bench]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import nm_core
+from markeredit.composite import fit_ad
+from markeredit.track import marker_corners
+from markeredit.video import VideoWriter, probe, read_frames
+from nm_core.geometry import pixel_grid, sample
+from nm_core.synth.flyingmarkers import render
+from nm_core.synth.photometric import shading_field
+from nm_core.synth.pool import _skimage_photos
+from nm_core.synth.warps import TPS, Warp
+
+W, H = 640, 480
+MH, MW = 300, 400          # marker (poster) size
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    lighting: bool
+    bending: bool
+
+
+VARIANTS = (Variant("planar", False, False), Variant("lighting", True, False), Variant("bending", False, True))
+
+
+def pose(t: float) -> np.ndarray:
+    """Marker->frame homography at time t in [0, 1]: drifting, turning, tilting."""
+    cx = W / 2 + 90 * np.sin(2 * np.pi * t)
+    cy = H / 2 + 40 * np.sin(4 * np.pi * t + 0.5)
+    s = 0.8 + 0.2 * np.cos(2 * np.pi * t)
+    a = 0.25 * np.sin(2 * np.pi * t)
+    tilt = 0.18 * np.sin(2 * np.pi * t + 1.0)
+    src = np.float32([[-0.5, -0.5], [MW - 0.5, -0.5], [MW - 0.5, MH - 0.5], [-0.5, MH - 0.5]])
+    rel = (src - [MW / 2 - 0.5, MH / 2 - 0.5]) * s
+    rel[:, 1] *= 1 + tilt * np.sign(rel[:, 0]) * 0.6      # perspective: one side taller
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    dst = rel @ R.T + [cx, cy]
+    return cv2.getPerspectiveTransform(src, dst.astype(np.float32)).astype(np.float64)
+
+
+def bend(t: float) -> TPS:
+    """A bend that breathes over time: the poster's middle column bulges in and out."""
+    g = np.linspace(-1, 1, 3)
+    src = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    dst = src.copy()
+    dst[[1, 4, 7], 0] += 0.12 * np.sin(2 * np.pi * t)
+    dst[[3, 4, 5], 1] += 0.08 * np.cos(2 * np.pi * t)
+    return TPS.fit(src, dst)
+
+
+def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: np.ndarray,
+                backdrop: np.ndarray, seed: int = 0) -> dict:
+    """Write ``video.mp4`` and the twin's frames (``twin.npy``, on disk) plus the truth."""
+    folder.mkdir(parents=True, exist_ok=True)
+    adl = fit_ad(ad, MH, MW, "stretch").rgb
+    twin = np.lib.format.open_memmap(folder / "twin.npy", "w+", np.uint8, (n, H, W, 3))
+    masks = np.lib.format.open_memmap(folder / "mask.npy", "w+", np.bool_, (n, H, W))
+    corners = np.zeros((n, 4, 2))
+    writer = VideoWriter(folder / "video.mp4", W, H, 30, crf=8)
+    bh, bw = backdrop.shape[:2]
+    for i in range(n):
+        t = i / max(n - 1, 1)
+        x0 = int((bw - W) * (0.5 + 0.4 * np.sin(2 * np.pi * t)))     # the camera pans
+        y0 = int((bh - H) * 0.5)
+        bg = np.ascontiguousarray(backdrop[y0:y0 + H, x0:x0 + W])
+        warp = Warp(pose(t), (MH, MW), bend(t) if variant.bending else None, "tps")
+        frames = []
+        for pic in (poster, adl):
+            img, alpha = render(pic, bg, warp)
+            f = img.astype(np.float32)
+            if variant.lighting:
+                # light falls to 30% of the marker's brightness and sweeps across the poster
+                gain = (1.0 - 0.7 * np.sin(np.pi * t)) * shading_field(np.random.default_rng(seed), H, W, 0.4)
+                f = f * gain[..., None]
+            noise = np.random.default_rng([seed, i]).normal(0, 2.0, f.shape)
+            frames.append(np.clip(f + noise + 0.5, 0, 255).astype(np.uint8))
+        writer.write(frames[0])
+        twin[i] = frames[1]
+        masks[i] = alpha > 0.5
+        corners[i] = marker_corners(pose(t), MH, MW)
+    writer.close()
+    twin.flush()
+    masks.flush()
+    np.save(folder / "corners.npy", corners)
+    return {"frames": n}
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    d = (a.astype(np.float64) - b)[mask]
+    mse = float((d ** 2).mean())
+    return 99.0 if mse == 0 else 10 * np.log10(255 ** 2 / mse)
+
+
+def score(out_video: Path, folder: Path, track_corners: np.ndarray | None, visible: np.ndarray | None,
+          seconds: float) -> dict:
+    twin = np.load(folder / "twin.npy", mmap_mode="r")
+    masks = np.load(folder / "mask.npy", mmap_mode="r")
+    truth = np.load(folder / "corners.npy")
+    inner = lambda m: cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    p_rgb, p_y = [], []
+    for i, f in enumerate(read_frames(out_video)):
+        m = inner(masks[i])
+        p_rgb.append(psnr(f, twin[i], m))
+        y = lambda im: cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY)
+        p_y.append(psnr(y(f), y(twin[i]), m))
+    res = {"psnr_rgb": float(np.mean(p_rgb)), "psnr_luma": float(np.mean(p_y)),
+           "fps": len(p_rgb) / seconds}
+    if track_corners is not None:
+        err = track_corners - truth                                # (n, 4, 2)
+        ok = visible
+        res["corner_rmse"] = float(np.sqrt((err[ok] ** 2).sum(-1).mean())) if ok.any() else float("nan")
+        d2 = err[2:] - 2 * err[1:-1] + err[:-2]
+        ok2 = ok[2:] & ok[1:-1] & ok[:-2]
+        res["jitter"] = float(np.sqrt((d2[ok2] ** 2).sum(-1).mean())) if ok2.any() else float("nan")
+        res["lost"] = int((~visible).sum())
+    return res
+
+
+def sift_paste(video: Path, poster: np.ndarray, ad: np.ndarray, out: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """The per-frame baseline: SIFT+H on every frame, warpPerspective the ad, paste it."""
+    m = nm_core.load_matcher("sift-h")
+    adl = fit_ad(ad, MH, MW, "stretch").rgb
+    info = probe(video)
+    corners = np.full((info.frames, 4, 2), np.nan)
+    vis = np.zeros(info.frames, bool)
+    t0 = time.perf_counter()
+    w = VideoWriter(out, info.width, info.height, info.rate)
+    for i, f in enumerate(read_frames(video)):
+        c = m.match(poster, f)
+        if c.homography is not None:
+            warped = cv2.warpPerspective(adl, c.homography, (info.width, info.height), flags=cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(np.ones((MH, MW), np.uint8), c.homography, (info.width, info.height)) > 0
+            f = f.copy()
+            f[mask] = warped[mask]
+            corners[i] = marker_corners(c.homography, MH, MW)
+            vis[i] = True
+        w.write(f)
+    w.close()
+    return corners, vis, time.perf_counter() - t0
+
+
+def run_cli(*args) -> float:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "markeredit", *map(str, args)], capture_output=True, text=True)
+    if r.returncode not in (0, 3):
+        raise RuntimeError(r.stderr)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--method", default="sift-h")
+    ap.add_argument("--out", default="data/video_bench")
+    args = ap.parse_args()
+    out = Path(args.out)
+    photos = dict(zip(("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"), _skimage_photos("test")))
+    poster = cv2.resize(photos["astronaut"], (MW, MH), interpolation=cv2.INTER_AREA)
+    ad = photos["coffee"]
+    backdrop = cv2.resize(photos["rocket"], (1100, 735), interpolation=cv2.INTER_CUBIC)
+    rows = []
+    for v in VARIANTS:
+        d = out / v.name
+        render_pair(v, args.frames, d, poster, ad, backdrop)
+        nm_core.save_image(d / "poster.png", poster)
+        nm_core.save_image(d / "ad.png", ad)
+        secs = run_cli("insert-ad", d / "video.mp4", "--marker", d / "poster.png", "--ad", d / "ad.png",
+                       "-o", d / "insert.mp4", "--method", args.method, "--overwrite", "--quiet")
+        tsecs = run_cli("track", d / "video.mp4", "--marker", d / "poster.png", "-o", d / "track.json",
+                        "--method", args.method, "--overwrite", "--quiet")
+        frames = json.loads((d / "track.json").read_text())["frames"]
+        vis = np.array([f["visible"] for f in frames])
+        corners = np.array([f["corners"] if f["visible"] else [[np.nan] * 2] * 4 for f in frames], float)
+        r = score(d / "insert.mp4", d, corners, vis, secs)
+        r["track_fps"] = len(frames) / tsecs
+        rows.append((v.name, f"markeredit ({args.method})", r))
+        bc, bv, bs = sift_paste(d / "video.mp4", poster, ad, d / "baseline.mp4")
+        rb = score(d / "baseline.mp4", d, bc, bv, bs)
+        rb["track_fps"] = float("nan")
+        rows.append((v.name, "per-frame SIFT+H paste", rb))
+    print(f"{args.frames} frames per variant, {W}x{H}; PSNR over the poster region against the twin")
+    print("| variant | method | PSNR luma | PSNR RGB | corner RMSE (px) | jitter (px) | lost frames | fps insert-ad | fps track |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, meth, r in rows:
+        print(f"| {name} | {meth} | {r['psnr_luma']:.2f} | {r['psnr_rgb']:.2f} | {r['corner_rmse']:.3f} "
+              f"| {r['jitter']:.3f} | {r['lost']} | {r['fps']:.1f} | {r['track_fps']:.1f} |")
+    (out / "results.json").write_text(json.dumps([{"variant": a, "method": b, **c} for a, b, c in rows], indent=1))
+
+
+if __name__ == "__main__":
+    main()
