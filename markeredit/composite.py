@@ -73,6 +73,7 @@ def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple
     """
     hm, wm = marker_hw
     H, W = frame_hw
+    planar = planar or state.map is None
     roi = _roi(state, hm, wm, H, W) if not planar else _roi(
         TrackState(state.index, None, None, state.homography, True, 1, 1, False), hm, wm, H, W)
     if roi is None:
@@ -127,7 +128,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     border = np.minimum.reduce([p[..., 0] + 0.5, wm - 0.5 - p[..., 0], p[..., 1] + 0.5, hm - 0.5 - p[..., 1]])
     feather = np.clip(np.nan_to_num(border, nan=0.0) * scale / max(edge_px, 1e-6), 0, 1)
     a = a * feather
-    if state.confidence is not None and not planar:
+    if state.confidence is not None and state.map is not None and not planar:
         a = a * np.clip(sample(state.confidence.astype(np.float32), p) * 2 - 0.5, 0, 1)
     a = (a * state.alpha)[..., None]
     out = frame.copy()

@@ -156,11 +156,13 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
         if keyframe > 0:
             maps = np.lib.format.open_memmap(Path(tmp) / "maps.npy", mode="w+", dtype=np.float32,
                                              shape=(keyframe, h, w, 2))
+            dense = np.zeros(keyframe, bool)
             tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
             tracker.update(key)
             for i in range(keyframe - 1, -1, -1):
                 s = tracker.update(np.asarray(before[i]))
-                if s.visible:
+                dense[i] = s.map is not None
+                if dense[i]:
                     maps[i] = s.map
                 back_states[i] = TrackState(i, None, None, s.homography, s.visible, s.alpha,
                                             s.mean_confidence, s.reacquired)
@@ -174,7 +176,7 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
             for i, frame in enumerate(read_frames(video)):
                 if i < keyframe:
                     b = back_states[i]
-                    s = TrackState(i, np.asarray(maps[i]) if b.visible else None, None, b.homography,
+                    s = TrackState(i, np.asarray(maps[i]) if dense[i] else None, None, b.homography,
                                    b.visible, b.alpha, b.mean_confidence, b.reacquired)
                 else:
                     s = tracker.update(frame)

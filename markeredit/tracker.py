@@ -44,7 +44,7 @@ class TrackState:
     """
 
     index: int
-    map: np.ndarray | None
+    map: np.ndarray | None          # None where the homography says all (a planar match)
     confidence: np.ndarray | None
     homography: np.ndarray | None
     visible: bool
@@ -83,6 +83,15 @@ class CornerFilter:
         self.x = pred + gain * r
         self.v = self.v + self.velocity_gain * gain * r
         return self.x.copy()
+
+
+def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
+    """Whether the dense map is the homography's own (classical matchers), on a coarse grid."""
+    from nm_core.geometry import pixel_grid
+
+    grid = pixel_grid(*c.map.shape[:2])[::8, ::8]
+    d = np.abs(apply_homography(c.homography, grid) - c.map[::8, ::8])
+    return bool(np.nanmax(d, initial=0.0) < tol)
 
 
 def _accepts_init(matcher) -> bool:
@@ -136,12 +145,15 @@ class MarkerTracker:
         self.prev = c
         hm, wm = self.marker.shape[:2]
         H, m = c.homography, c.map
+        if _is_planar(c):
+            m = None  # nothing beyond the homography: compositing can skip the dense inversion
         if self.cfg.smooth:
             raw = marker_corners(H, hm, wm)
             smooth = self.filter(raw.reshape(-1)).reshape(4, 2)
             D = cv2.getPerspectiveTransform(raw.astype(np.float32), smooth.astype(np.float32))
             H = D @ H
-            m = apply_homography(D, m).astype(np.float32)
+            if m is not None:
+                m = apply_homography(D, m).astype(np.float32)
         step = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
         # confidence of 0.5 and below fades an insert out; 0.8 and above shows it fully
         target = float(np.clip((mean - 0.5) / 0.3, 0.0, 1.0)) if mean < 0.8 else 1.0

@@ -1,6 +1,7 @@
 """Classical baselines: keypoints, ratio test and a robust homography (the paper's SIFT+H)."""
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import cv2
@@ -44,11 +45,20 @@ class KeypointHomographyMatcher:
             self._norm = cv2.NORM_HAMMING
         else:
             raise ValueError(f"unknown detector {config.detector!r}")
+        self._cache_key, self._cache = None, None
+
+    def _marker_features(self, marker: np.ndarray):
+        """Keypoints of the marker, cached: a video matches the same marker in every frame."""
+        key = hashlib.blake2b(np.ascontiguousarray(marker).data, digest_size=16).digest() + bytes(str(marker.shape), "ascii")
+        if self._cache_key != key:
+            self._cache = self._det.detectAndCompute(_gray(marker), None)
+            self._cache_key = key
+        return self._cache
 
     def estimate_homography(self, marker: np.ndarray, image: np.ndarray) -> np.ndarray | None:
         """Marker->image homography ``(3, 3)``, or None when matching fails."""
         c = self.config
-        k1, d1 = self._det.detectAndCompute(_gray(marker), None)
+        k1, d1 = self._marker_features(marker)
         k2, d2 = self._det.detectAndCompute(_gray(image), None)
         if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
             return None

@@ -1,0 +1,112 @@
+"""Frames per second of each markeredit command at 640x480 and 1280x720, beside the floor:
+ffmpeg alone decoding and re-encoding the same video. Then where the time goes, per stage.
+
+    python benchmarks/speed.py [--frames 60] [--method sift-h] [--out data/speed]
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import imageio_ffmpeg
+import numpy as np
+
+import nm_core
+from markeredit.composite import composite, fit_ad
+from markeredit.tracker import MarkerTracker
+from markeredit.video import VideoWriter, probe, read_frames
+from nm_core.synth.flyingmarkers import render
+from nm_core.synth.pool import _skimage_photos
+from nm_core.synth.posters import make_poster
+from nm_core.synth.warps import Warp
+
+
+def make_video(path: Path, w: int, h: int, n: int) -> np.ndarray:
+    """A poster drifting over a photo; returns the poster."""
+    photos = _skimage_photos("test")
+    poster = make_poster(np.random.default_rng(3), 300, 400, list(photos))
+    bg = cv2.resize(photos[2], (w, h), interpolation=cv2.INTER_CUBIC)
+    wr = VideoWriter(path, w, h, 30, crf=12)
+    src = np.float32([[-0.5, -0.5], [399.5, -0.5], [399.5, 299.5], [-0.5, 299.5]])
+    for i in range(n):
+        s = 0.5 * h / 300 * (1 + 0.1 * np.sin(i / 9))
+        dst = (src - [200, 150]) * s + [w / 2 + 0.15 * w * np.sin(i / 15), h / 2]
+        Hm = cv2.getPerspectiveTransform(src, dst.astype(np.float32)).astype(np.float64)
+        img, _ = render(poster, bg, Warp(Hm, (300, 400)))
+        wr.write(img)
+    wr.close()
+    return poster
+
+
+def timed(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--method", default="sift-h")
+    ap.add_argument("--out", default="data/speed")
+    a = ap.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ff = imageio_ffmpeg.get_ffmpeg_exe()
+    me = [sys.executable, "-m", "markeredit"]
+    print(f"{a.frames} frames, method {a.method}; fps (ratio to the ffmpeg floor)")
+    print("| size | ffmpeg decode + encode | track | insert-ad | propagate |")
+    print("|---|---|---|---|---|")
+    stages = {}
+    for w, h in ((640, 480), (1280, 720)):
+        v = out / f"in_{w}x{h}.mp4"
+        poster = make_video(v, w, h, a.frames)
+        nm_core.save_image(out / "poster.png", poster)
+        nm_core.save_image(out / "ad.png", _skimage_photos("test")[1])
+        key = next(iter(read_frames(v))).copy()
+        cv2.circle(key, (w // 2, h // 2), h // 12, (255, 0, 0), -1)
+        nm_core.save_image(out / f"edit_{w}.png", key)
+        floor = timed([ff, "-y", "-loglevel", "error", "-i", str(v), "-c:v", "libx264", "-crf", "18",
+                       str(out / "floor.mp4")])
+        common = ["--method", a.method, "--overwrite", "--quiet"]
+        t_track = timed(me + ["track", str(v), "--marker", str(out / "poster.png"), "-o", str(out / "t.json")] + common)
+        t_ins = timed(me + ["insert-ad", str(v), "--marker", str(out / "poster.png"), "--ad", str(out / "ad.png"),
+                            "-o", str(out / "ins.mp4")] + common)
+        t_prop = timed(me + ["propagate", str(v), "--marker", str(out / f"edit_{w}.png"), "-o", str(out / "prop.mp4")]
+                       + common)
+        f = lambda t: f"{a.frames / t:.1f} ({floor / t:.2f})"
+        print(f"| {w}x{h} | {a.frames / floor:.1f} (1.00) | {f(t_track)} | {f(t_ins)} | {f(t_prop)} |")
+        # Where the time of insert-ad goes, stage by stage, in this process.
+        m = nm_core.load_matcher(a.method)
+        tracker = MarkerTracker(m, poster, 30)
+        layer = fit_ad(_skimage_photos("test")[1], 300, 400, "stretch")
+        t = dict.fromkeys(("decode", "match + track", "composite", "encode"), 0.0)
+        wr = VideoWriter(out / "stage.mp4", w, h, 30)
+        t0 = time.perf_counter()
+        for frame in read_frames(v):
+            t1 = time.perf_counter()
+            t["decode"] += t1 - t0
+            s = tracker.update(frame)
+            t2 = time.perf_counter()
+            t["match + track"] += t2 - t1
+            o = composite(frame, layer, s)
+            t3 = time.perf_counter()
+            t["composite"] += t3 - t2
+            wr.write(o)
+            t0 = time.perf_counter()
+            t["encode"] += t0 - t3
+        wr.close()
+        stages[f"{w}x{h}"] = t
+    print("\nwhere insert-ad's time goes (ms per frame)")
+    print("| size | " + " | ".join(next(iter(stages.values()))) + " |")
+    print("|---|" + "---|" * len(next(iter(stages.values()))))
+    for size, t in stages.items():
+        print(f"| {size} | " + " | ".join(f"{1000 * v / a.frames:.1f}" for v in t.values()) + " |")
+
+
+if __name__ == "__main__":
+    main()
