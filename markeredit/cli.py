@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--marker", required=True, help="picture of the marker")
     t.add_argument("-o", "--output", required=True, help="track file (.json)")
     t.add_argument("--csv", help="also write corner pins as CSV")
+    t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
+    t.add_argument("--stride", type=int, default=8, help="marker pixels between saved map samples (default 8)")
     _common(t, "sift-h")
 
     a = sub.add_parser("insert-ad", help="replace the marker by another picture in every frame",
@@ -87,28 +89,21 @@ def _check_outputs(a, *outs):
 
 def cmd_track(a) -> int:
     from nm_core import load_image
-    from nm_core.outputs import atomic_output
 
-    from .pipeline import track_video
-    from .track import tracks_to_csv, tracks_to_json
+    from .pipeline import save_track
     from .video import probe
 
     marker = load_image(a.marker)
     info = probe(a.video)
-    _check_outputs(a, a.output, a.csv)
-    tracks = list(track_video(a.video, marker, _matcher(a), progress=not a.quiet))
+    _check_outputs(a, a.output, a.csv, a.maps)
     meta = {"video": a.video, "marker": a.marker, "method": a.method, "fps": info.fps,
             "size": [info.width, info.height], "marker_size": [marker.shape[1], marker.shape[0]],
             "convention": "pixel centres at integer coordinates, x right, y down; "
                           "homography maps marker pixels to frame pixels"}
-    with atomic_output(a.output, inputs=(a.video, a.marker), overwrite=a.overwrite) as tmp:
-        tmp.write_text(tracks_to_json(meta, tracks))
-    if a.csv:
-        with atomic_output(a.csv, inputs=(a.video, a.marker), overwrite=a.overwrite) as tmp:
-            tmp.write_text(tracks_to_csv(tracks))
-    seen = sum(t.visible for t in tracks)
-    print(f"{a.video}: marker visible in {seen} of {len(tracks)} frames -> {a.output}")
-    return _report_unseen(a, seen)
+    r = save_track(a.video, marker, _matcher(a), a.output, meta, csv=a.csv, maps=a.maps, stride=a.stride,
+                   overwrite=a.overwrite, progress=not a.quiet, inputs=(a.marker,))
+    print(f"{a.video}: marker visible in {r.visible} of {r.frames} frames -> {a.output}")
+    return _report_unseen(a, r.visible)
 
 
 def _report_unseen(a, seen: int) -> int:

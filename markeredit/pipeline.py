@@ -38,13 +38,73 @@ def _record(state: TrackState, fps: float, marker_hw) -> FrameTrack:
                       state.homography.tolist(), marker_corners(state.homography, hm, wm).round(3).tolist())
 
 
-def track_video(video: str | os.PathLike, marker: np.ndarray, matcher,
-                config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[FrameTrack]:
-    """Yield one FrameTrack per frame of ``video`` (one frame in memory at a time)."""
+def track_states(video: str | os.PathLike, marker: np.ndarray, matcher,
+                 config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[TrackState]:
+    """Yield the tracker's state in every frame of ``video`` (one frame in memory at a time)."""
     info = probe(video)
     tracker = MarkerTracker(matcher, marker, info.fps, config)
     for frame in tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress):
-        yield _record(tracker.update(frame), info.fps, marker.shape[:2])
+        yield tracker.update(frame)
+
+
+def track_video(video: str | os.PathLike, marker: np.ndarray, matcher,
+                config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[FrameTrack]:
+    """Yield one FrameTrack per frame of ``video``."""
+    fps = probe(video).fps
+    for s in track_states(video, marker, matcher, config, progress):
+        yield _record(s, fps, marker.shape[:2])
+
+
+def save_track(video: str | os.PathLike, marker: np.ndarray, matcher, output: str | os.PathLike,
+               meta: dict, csv: str | os.PathLike | None = None, maps: str | os.PathLike | None = None,
+               stride: int = 8, overwrite: bool = False, config: TrackerConfig = TrackerConfig(),
+               progress: bool = True, inputs: tuple = ()) -> RunSummary:
+    """Track and write the track file, and optionally corner pins (CSV) and the dense maps.
+
+    maps: an ``.npz`` with ``maps`` float32 ``(frames, ceil(Hm/stride), ceil(Wm/stride), 2)``
+    (frame pixels of the marker pixels ``(stride*j, stride*i)``, NaN where not visible),
+    ``confidence`` float16 of the same grid, ``stride`` and ``marker_size`` (w, h). Written
+    frame by frame to disk, so memory does not grow with the video.
+    """
+    import zipfile
+
+    from nm_core.geometry import homography_map
+    from nm_core.outputs import atomic_output
+
+    from .track import tracks_to_csv, tracks_to_json
+
+    info = probe(video)
+    hm, wm = marker.shape[:2]
+    gh, gw = -(-hm // stride), -(-wm // stride)
+    ins = (video, *inputs)
+    tracks = []
+    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp:
+        mm = cm = None
+        if maps:
+            mm = np.lib.format.open_memmap(Path(tmp) / "maps.npy", "w+", np.float32, (info.frames, gh, gw, 2))
+            cm = np.lib.format.open_memmap(Path(tmp) / "conf.npy", "w+", np.float16, (info.frames, gh, gw))
+        for s in track_states(video, marker, matcher, config, progress):
+            tracks.append(_record(s, info.fps, (hm, wm)))
+            if mm is not None and s.index < info.frames:
+                if s.visible:
+                    m = s.map if s.map is not None else homography_map(s.homography, hm, wm)
+                    mm[s.index] = m[::stride, ::stride]
+                    cm[s.index] = s.confidence[::stride, ::stride] if s.confidence is not None else 1
+                else:
+                    mm[s.index] = np.nan
+                    cm[s.index] = 0
+        with atomic_output(output, inputs=ins, overwrite=overwrite) as t:
+            t.write_text(tracks_to_json(meta, tracks))
+        if csv:
+            with atomic_output(csv, inputs=ins, overwrite=overwrite) as t:
+                t.write_text(tracks_to_csv(tracks))
+        if maps:
+            with atomic_output(maps, inputs=ins, overwrite=overwrite) as t, zipfile.ZipFile(t, "w") as z:
+                for name, arr in (("maps", mm), ("confidence", cm), ("stride", np.array(stride)),
+                                  ("marker_size", np.array([wm, hm]))):
+                    with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                        np.lib.format.write_array(f, arr)
+    return RunSummary(len(tracks), sum(t.visible for t in tracks))
 
 
 def _debug_writer(debug, info, inputs, overwrite, crf):

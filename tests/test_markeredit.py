@@ -142,3 +142,15 @@ def marker_corners_point(H, x, y):
     from nm_core.geometry import apply_homography
 
     return apply_homography(H, np.array([[x, y]], float))[0]
+
+
+def test_track_saves_dense_maps(clip, tmp_path):
+    from nm_core.geometry import homography_map
+
+    r = run_cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o",
+                tmp_path / "t.json", "--maps", tmp_path / "maps.npz", "--stride", 16, "--quiet")
+    assert r.returncode == 0, r.stderr
+    z = np.load(tmp_path / "maps.npz")
+    assert z["maps"].shape == (12, 15, 20, 2) and int(z["stride"]) == 16
+    truth = homography_map(shifted(7), 240, 320)[::16, ::16]
+    assert np.abs(z["maps"][7] - truth).max() < 2.0
