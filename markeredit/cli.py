@@ -148,15 +148,9 @@ COMMANDS = {"track": cmd_track, "insert-ad": cmd_insert_ad, "propagate": cmd_pro
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return COMMANDS[args.command](args)
-    except KeyboardInterrupt:
-        print("markeredit: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, OSError, RuntimeError) as e:
-        print(f"markeredit: error: {e}", file=sys.stderr)
-        return 1
+    from nm_core.cli import dispatch
+
+    return dispatch("markeredit", build_parser(), COMMANDS, argv)
 
 
 if __name__ == "__main__":

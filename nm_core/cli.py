@@ -210,16 +210,23 @@ COMMANDS = {"match": cmd_match, "synth": cmd_synth, "eval": cmd_eval,
             "convert-oxford": cmd_convert_oxford, "train": cmd_train}
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: list[str] | None) -> int:
+    """Run the chosen command; expected failures become one line on stderr and an exit code
+    (1 for errors, 130 for Ctrl-C), never a traceback."""
+    args = parser.parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        return commands[args.command](args)
     except KeyboardInterrupt:
-        print("nm_core: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except (ValueError, OSError, RuntimeError) as e:
-        print(f"nm_core: error: {e}", file=sys.stderr)
+        message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"{prog}: error: {message}", file=sys.stderr)
         return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return dispatch("nm_core", build_parser(), COMMANDS, argv)
 
 
 if __name__ == "__main__":
