@@ -210,15 +210,29 @@ COMMANDS = {"match": cmd_match, "synth": cmd_synth, "eval": cmd_eval,
             "convert-oxford": cmd_convert_oxford, "train": cmd_train}
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised like Ctrl-C so that temporary outputs are cleaned up on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: list[str] | None) -> int:
     """Run the chosen command; expected failures become one line on stderr and an exit code
-    (1 for errors, 130 for Ctrl-C), never a traceback."""
+    (1 for errors, 130 for Ctrl-C, 143 for SIGTERM), never a traceback."""
+    import signal
+
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return commands[args.command](args)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"{prog}: terminated", file=sys.stderr)
+        return 143
     except (ValueError, OSError, RuntimeError) as e:
         message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"{prog}: error: {message}", file=sys.stderr)

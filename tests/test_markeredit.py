@@ -154,3 +154,25 @@ def test_track_saves_dense_maps(clip, tmp_path):
     assert z["maps"].shape == (12, 15, 20, 2) and int(z["stride"]) == 16
     truth = homography_map(shifted(7), 240, 320)[::16, ::16]
     assert np.abs(z["maps"][7] - truth).max() < 2.0
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_midway_leaves_nothing_behind(clip, tmp_path, sig):
+    import signal
+    import sys
+    import time
+
+    out = tmp_path / "out.mp4"
+    p = subprocess.Popen([sys.executable, "-m", "markeredit", "insert-ad", str(clip / "clip.mp4"), "--marker",
+                          str(clip / "marker.png"), "--ad", str(clip / "ad.png"), "-o", str(out), "--quiet"],
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not any(tmp_path.iterdir()) and time.time() < deadline and p.poll() is None:
+        time.sleep(0.05)  # wait until the temporary output exists: the run is midway
+    p.send_signal(getattr(signal, sig))
+    rc = p.wait(timeout=60)
+    if rc == 0:
+        pytest.skip("the run finished before the signal arrived")
+    assert rc == (130 if sig == "SIGINT" else 143)
+    assert "Traceback" not in p.stderr.read()
+    assert list(tmp_path.iterdir()) == []
