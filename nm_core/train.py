@@ -41,7 +41,7 @@ class TrainConfig:
     gamma: float = 0.8               # L_syn stage weighting
     w_vis: float = 0.5               # visibility loss weight
     w_match: float = 1.0             # cross-entropy on the global match (not in the paper)
-    p_init: float = 0.5              # share of steps that start from a perturbed homography
+    p_init: float = 0.9              # share of steps that start from a perturbed homography
     p_sed: float = 0.2               # share of steps on posed pairs with L_SED (paper's L_all)
     w_sed: float = 0.1               # L_SED weight (it is in pixels, like L_syn, but noisier)
     sed_cap: float = 20.0            # robust cap of the SED per pixel, working pixels
@@ -60,8 +60,10 @@ TINY_MODEL = ModelConfig(work_size=(64, 64), encoder_dims=(8, 12, 16), feature_d
                          hidden_dim=16, context_dim=16, corr_levels=2, corr_radius=2, iters=2)
 
 TRAIN_PRESETS = {
-    # The shipped default: a few thousand steps on a 2-core CPU.
-    "cpu-small": TrainConfig(),
+    # The shipped default: a few thousand steps on a 2-core CPU. The budget buys refinement
+    # of a classical start, not large displacements from scratch (see README), so nine steps
+    # in ten start from a perturbed homography.
+    "cpu-small": TrainConfig(steps=2600),
     # The paper's hyper-parameters, for GPU users.
     "paper": TrainConfig(model=MODEL_PRESETS["paper"], steps=100_000, batch=12, lr=1e-4,
                          weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8),
