@@ -2,6 +2,7 @@
 # The README's correspondence tables: FlyingMarkers test set (200 pairs, 640x480,
 # photometric "default", seed 1, built-in test pool) and the three Oxford sequences.
 #   METHODS=sift-h,orb-h bash benchmarks/correspondence.sh
+#   METHODS=neural,neural-only,sift-h,orb-h WEIGHTS=runs/small/best.pt bash benchmarks/correspondence.sh
 set -euo pipefail
 METHODS=${METHODS:-sift-h,orb-h}
 OUT=${OUT:-data/bench}
@@ -10,12 +11,14 @@ mkdir -p "$OUT"
 [ -d "$OUT/fm_test" ] || nm_core synth -o "$OUT/fm_test" --n 200 --seed 1 --size 640x480 \
     --photometric default --images builtin:test --quiet
 tag=${METHODS//,/_}
-nm_core eval "$OUT/fm_test" --method "$METHODS" --json "$OUT/fm_test.$tag.json" --overwrite --quiet \
+WEIGHTS_ARGS=()
+[ -n "${WEIGHTS:-}" ] && WEIGHTS_ARGS=(--weights "$WEIGHTS")
+nm_core eval "$OUT/fm_test" --method "$METHODS" "${WEIGHTS_ARGS[@]}" --json "$OUT/fm_test.$tag.json" --overwrite --quiet \
     | tee "$OUT/fm_test.$tag.md"
 if [ -d "$SHARED/oxford" ]; then
   for s in graf boat bikes; do
     [ -d "$OUT/oxford_$s" ] || nm_core convert-oxford "$SHARED/oxford/$s" -o "$OUT/oxford_$s"
-    nm_core eval "$OUT/oxford_$s" --method "$METHODS" --json "$OUT/oxford_$s.$tag.json" --overwrite --quiet \
+    nm_core eval "$OUT/oxford_$s" --method "$METHODS" "${WEIGHTS_ARGS[@]}" --json "$OUT/oxford_$s.$tag.json" --overwrite --quiet \
         | tee "$OUT/oxford_$s.$tag.md"
   done
 else

@@ -28,6 +28,8 @@ class PairScore:
     pck3: float
     pck5: float
     epe: float          # mean over valid pixels the method located
+    pck3_confident: float   # PCK-3 over the valid pixels the method gives confidence >= 0.5
+    invisible_rejected: float   # share of truly invisible marker pixels given confidence < 0.5
     ssim: float
     psnr: float
     coverage: float     # |S'| over the true marker area in the image (or the image area)
@@ -44,6 +46,8 @@ class MethodSummary:
     pck3: float
     pck5: float
     epe: float
+    pck3_confident: float
+    invisible_rejected: float
     ssim_mean: float
     ssim_median: float
     psnr_mean: float
@@ -59,13 +63,16 @@ def score_pair(matcher: Matcher, rec) -> PairScore:
     c = matcher.match(rec.marker, rec.image)
     seconds = time.perf_counter() - t0
     nan = float("nan")
-    p1 = p3 = p5 = epe_mean = nan
+    p1 = p3 = p5 = epe_mean = p3c = rej = nan
     if rec.map is not None:
         epe = endpoint_error(c.map, rec.map)
         valid = rec.valid
         p1, p3, p5 = (pck(epe, valid, t) for t in THRESHOLDS)
         located = valid & np.isfinite(epe)
         epe_mean = float(epe[located].mean()) if located.any() else nan
+        p3c = pck(epe, valid & (c.confidence >= 0.5), 3)
+        hidden = ~valid
+        rej = float((c.confidence[hidden] < 0.5).mean()) if hidden.any() else nan
     shape = rec.image.shape[:2]
     target = rec.image_ref if rec.image_ref is not None else rec.image
     ssim = psnr = coverage = nan
@@ -79,7 +86,7 @@ def score_pair(matcher: Matcher, rec) -> PairScore:
             coverage = float(covered.sum() / max(truth_area.sum(), 1))
         else:
             coverage = float(covered.mean())
-    return PairScore(rec.name, not c.found, p1, p3, p5, epe_mean, ssim, psnr, coverage, seconds)
+    return PairScore(rec.name, not c.found, p1, p3, p5, epe_mean, p3c, rej, ssim, psnr, coverage, seconds)
 
 
 def _mean(v):
@@ -98,6 +105,7 @@ def summarize(method: str, scores: list[PairScore]) -> MethodSummary:
         method, len(scores),
         _mean([s.pck1 for s in scores]), _mean([s.pck3 for s in scores]),
         _mean([s.pck5 for s in scores]), _mean([s.epe for s in scores]),
+        _mean([s.pck3_confident for s in scores]), _mean([s.invisible_rejected for s in scores]),
         _mean([s.ssim for s in ok]), _median([s.ssim for s in ok]),
         _mean([s.psnr for s in ok if math.isfinite(s.psnr)]),
         _median([s.psnr for s in ok]),
@@ -120,12 +128,13 @@ def evaluate(folder: str | os.PathLike, matchers: list[Matcher], quiet: bool = F
 
 def format_table(summaries: list[MethodSummary]) -> str:
     """A Markdown table of the summaries, one row per method."""
-    head = ("| method | PCK-1 | PCK-3 | PCK-5 | EPE | SSIM mean / median | PSNR mean / median "
-            "| coverage | failed | s / pair |")
-    rows = [head, "|" + "---|" * 10]
+    head = ("| method | PCK-1 | PCK-3 | PCK-5 | EPE | PCK-3 conf>0.5 | hidden rejected "
+            "| SSIM mean / median | PSNR mean / median | coverage | failed | s / pair |")
+    rows = [head, "|" + "---|" * 12]
     f = lambda x, d=3: "-" if math.isnan(x) else f"{x:.{d}f}"
     for s in summaries:
         rows.append(f"| {s.method} | {f(s.pck1)} | {f(s.pck3)} | {f(s.pck5)} | {f(s.epe, 2)} "
+                    f"| {f(s.pck3_confident)} | {f(s.invisible_rejected)} "
                     f"| {f(s.ssim_mean)} / {f(s.ssim_median)} | {f(s.psnr_mean, 2)} / {f(s.psnr_median, 2)} "
                     f"| {f(s.coverage)} | {s.failure_rate:.3f} | {f(s.seconds)} |")
     return "\n".join(rows)
