@@ -27,6 +27,7 @@ from .model import MODEL_PRESETS, MarkerNet, ModelConfig
 from .model.checkpoint import config_to_dict, load_model, save_model
 from .synth import ImagePool, make_pair
 from .synth.flyingmarkers import config_for
+from .synth.warps import WarpConfig
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,8 @@ class TrainConfig:
     w_vis: float = 0.5               # visibility loss weight
     w_match: float = 1.0             # cross-entropy on the global match (not in the paper)
     p_init: float = 0.9              # share of steps that start from a perturbed homography
+    init_jitter: tuple[float, float, float] = (0.5, 4.0, 10.0)   # corner noise sigma: U(a, b), or U(b, c) for 30%
+    warp_kinds: tuple[str, ...] = ("affine", "homography", "tps", "tps")   # bends twice as often
     p_sed: float = 0.2               # share of steps on posed pairs with L_SED (paper's L_all)
     w_sed: float = 0.1               # L_SED weight (it is in pixels, like L_syn, but noisier)
     sed_cap: float = 20.0            # robust cap of the SED per pixel, working pixels
@@ -63,7 +66,7 @@ TRAIN_PRESETS = {
     # The shipped default: a few thousand steps on a 2-core CPU. The budget buys refinement
     # of a classical start, not large displacements from scratch (see README), so nine steps
     # in ten start from a perturbed homography.
-    "cpu-small": TrainConfig(steps=2600),
+    "cpu-small": TrainConfig(steps=2000, lr=2.5e-4),
     # The paper's hyper-parameters, for GPU users.
     "paper": TrainConfig(model=MODEL_PRESETS["paper"], steps=100_000, batch=12, lr=1e-4,
                          weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8),
@@ -75,7 +78,8 @@ TRAIN_PRESETS = {
 
 # ---------------------------------------------------------------------------- data
 def perturbed_homography_map(gt: np.ndarray, valid: np.ndarray, rng: np.random.Generator,
-                             size: tuple[int, int]) -> np.ndarray:
+                             size: tuple[int, int], jitter: tuple[float, float, float] = (0.5, 4.0, 10.0)
+                             ) -> np.ndarray:
     """A classical-looking start: the best-fit homography of the truth with its corners
     jittered by a few pixels (now and then by many). Returns ``(h, w, 2)`` float32."""
     from .geometry import apply_homography, homography_map, pixel_grid
@@ -90,7 +94,8 @@ def perturbed_homography_map(gt: np.ndarray, valid: np.ndarray, rng: np.random.G
     if H is None:
         return gt.copy()
     src = np.float64([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
-    sigma = rng.uniform(0, 2.0) if rng.random() < 0.85 else rng.uniform(2.0, 8.0)
+    a, b, c = jitter
+    sigma = rng.uniform(a, b) if rng.random() < 0.7 else rng.uniform(b, c)
     dst = apply_homography(H, src) + rng.normal(0, sigma, (4, 2))
     Hj = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
     return homography_map(Hj, h, w)
@@ -159,7 +164,8 @@ class FlyingMarkersStream(Dataset):
         self.cfg, self.seed = cfg, seed
         self.pool = ImagePool(cfg.images)
         names, probs = zip(*cfg.photometric)
-        self.synth = [config_for(n, cfg.model.work_size) for n in names]
+        self.synth = [replace(config_for(n, cfg.model.work_size),
+                              warp=WarpConfig(kinds=tuple(cfg.warp_kinds))) for n in names]
         self.probs = np.array(probs) / sum(probs)
         self.posed = PosedSource(cfg, self.pool) if cfg.p_sed > 0 else None
 
@@ -172,7 +178,7 @@ class FlyingMarkersStream(Dataset):
             return self.posed(rng, self.seed, index)
         scfg = self.synth[int(rng.choice(len(self.synth), p=self.probs))]
         p = make_pair(self.pool, scfg, self.seed, index)
-        init = perturbed_homography_map(p.map, p.valid, rng, p.marker.shape[:2])
+        init = perturbed_homography_map(p.map, p.valid, rng, p.marker.shape[:2], self.cfg.init_jitter)
         gt = np.nan_to_num(p.map, nan=0.0)
         return {"marker": _img(p.marker), "image": _img(p.image),
                 "map": torch.from_numpy(gt).permute(2, 0, 1),
