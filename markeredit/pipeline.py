@@ -4,6 +4,7 @@ Every function streams: frames are decoded, processed and encoded one at a time.
 """
 from __future__ import annotations
 
+import itertools
 import os
 import tempfile
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ import contextlib
 
 from .composite import Layer, composite, debug_frame, fit_ad
 from .track import FrameTrack, marker_corners
-from .tracker import MarkerTracker, TrackerConfig, TrackState
+from .tracker import MarkerTracker, TrackerConfig, TrackState, smoothed
 from .video import VideoError, atomic_video, probe, read_frames
 
 
@@ -43,8 +44,9 @@ def track_states(video: str | os.PathLike, marker: np.ndarray, matcher,
     """Yield the tracker's state in every frame of ``video`` (one frame in memory at a time)."""
     info = probe(video)
     tracker = MarkerTracker(matcher, marker, info.fps, config)
-    for frame in tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress):
-        yield tracker.update(frame)
+    frames = tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress)
+    for _, s in smoothed(((None, tracker.update(f)) for f in frames), marker.shape[:2], config):
+        yield s
 
 
 def track_video(video: str | os.PathLike, marker: np.ndarray, matcher,
@@ -128,9 +130,8 @@ def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, outp
     ins = (video, *inputs)
     with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as w, \
             _debug_writer(debug, info, ins, overwrite, crf) as dbg:
-        for frame in tqdm(read_frames(video), total=info.frames, desc="insert-ad", unit="frame",
-                          disable=not progress):
-            s = tracker.update(frame)
+        frames = tqdm(read_frames(video), total=info.frames, desc="insert-ad", unit="frame", disable=not progress)
+        for frame, s in smoothed(((f, tracker.update(f)) for f in frames), marker.shape[:2], config):
             seen += s.visible
             n += 1
             w.write(composite(frame, layer, s, planar))
@@ -219,8 +220,8 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
             dense = np.zeros(keyframe, bool)
             tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
             tracker.update(key)
-            for i in range(keyframe - 1, -1, -1):
-                s = tracker.update(np.asarray(before[i]))
+            raw = ((i, tracker.update(np.asarray(before[i]))) for i in range(keyframe - 1, -1, -1))
+            for i, s in smoothed(raw, (h, w), config):
                 dense[i] = s.map is not None
                 if dense[i]:
                     maps[i] = s.map
@@ -233,16 +234,27 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
         ins = (video, *inputs)
         with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as wr, \
                 _debug_writer(debug, info, ins, overwrite, crf) as dbg:
-            for i, frame in enumerate(read_frames(video)):
-                if i < keyframe:
+            frames = enumerate(read_frames(video))
+
+            def back():  # already smoothed in their own pass
+                if keyframe == 0:
+                    return
+                for i, frame in frames:
                     b = back_states[i]
-                    s = TrackState(i, np.asarray(maps[i]) if dense[i] else None, None, b.homography,
-                                   b.visible, b.alpha, b.mean_confidence, b.reacquired)
-                else:
-                    s = tracker.update(frame)
-                    if i == keyframe:  # the keyframe itself gets the edit exactly as drawn
-                        s = TrackState(i, None, None, np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]),
-                                       True, 1.0, 1.0, False)
+                    yield (i, frame), TrackState(i, np.asarray(maps[i]) if dense[i] else None, None,
+                                                 b.homography, b.visible, b.alpha, b.mean_confidence,
+                                                 b.reacquired)
+                    if i == keyframe - 1:
+                        return
+
+            def forward():
+                for i, frame in frames:
+                    yield (i, frame), tracker.update(frame)
+
+            for (i, frame), s in itertools.chain(back(), smoothed(forward(), (h, w), config)):
+                if i == keyframe:  # the keyframe itself gets the edit exactly as drawn
+                    s = TrackState(i, None, None, np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]),
+                                   True, 1.0, 1.0, False)
                 seen += s.visible
                 n += 1
                 wr.write(composite(frame, layer, s, planar or i == keyframe))

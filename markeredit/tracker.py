@@ -2,17 +2,16 @@
 
 Each frame starts from the previous frame's correspondence when the matcher accepts a
 start (the neural ones do) and the marker was visible; when confidence falls (the marker
-leaves and re-enters, a cut) the tracker re-acquires from scratch. The marker's four corners
-are smoothed by an adaptive constant-velocity filter (CornerFilter): small residuals against
-the predicted motion are jitter and are damped, large ones are real changes and are followed
-at once, so a still marker does not shake and a moving one does not lag. The smoothing is
-applied to the dense map as the homography that moves the raw corners to the smoothed ones,
-so bends survive it.
+leaves and re-enters, a cut) the tracker re-acquires from scratch. The tracker's raw states
+are then smoothed by ``Smoother``: fixed-lag Savitzky-Golay smoothing of the four corners,
+which does not lag behind motion because the fit is centred (the output is a few frames
+behind the input, the content is not). The smoothing is applied to the dense map as the
+homography that moves the raw corners to the smoothed ones, so bends survive it.
 """
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -27,9 +26,8 @@ from .track import marker_corners
 class TrackerConfig:
     min_visible: float = 0.02       # share of marker pixels with confidence >= 0.5 to count as seen
     reacquire_below: float = 0.4    # mean confidence under which a warm start is retried cold
-    corner_noise: float = 0.5       # pixels of corner jitter the filter smooths away
-    min_gain: float = 0.25          # the filter's gain for residuals well inside the noise
-    velocity_gain: float = 0.3      # how fast the filter's velocity follows a change
+    smooth_radius: int = 3          # frames before and after that a frame's corners are fitted to
+    smooth_degree: int = 2          # degree of that fit: exact for constant acceleration
     fade_seconds: float = 0.2       # inserts fade in over this time after (re)acquisition
     smooth: bool = True
 
@@ -53,36 +51,89 @@ class TrackState:
     reacquired: bool
 
 
-class CornerFilter:
-    """An adaptive alpha-beta (g-h) filter with a constant-velocity model, per coordinate.
+def _fit_centre(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
+    """Value at t = 0 of the least-squares polynomial through ``(t, y)``; y ``(n, d)``."""
+    d = min(degree, len(t) - 1)
+    A = np.vander(t.astype(np.float64), d + 1, increasing=True)
+    return np.linalg.lstsq(A, y, rcond=None)[0][0]
 
-    Each frame the corners are predicted from their velocity; the measurement corrects the
-    prediction by a gain that grows with the size of the surprise: residuals below
-    ``noise`` pixels (jitter) are mostly ignored, residuals of several ``noise`` are taken
-    whole (a real change of motion). Constant motion is followed without lag, which a plain
-    low-pass filter cannot do.
+
+class Smoother:
+    """Fixed-lag smoothing of the marker's corners (Savitzky-Golay, in a stream).
+
+    A frame's corners are replaced by the value of a low-degree polynomial fitted to the
+    corners of the ``radius`` frames before and after it (within the same visible run), so the
+    output is ``radius`` frames behind the input. A centred fit does not lag behind motion
+    (it is exact for motion of its degree) while averaging the measurement noise away.
     """
 
-    def __init__(self, noise: float, min_gain: float, velocity_gain: float):
-        self.noise, self.min_gain, self.velocity_gain = noise, min_gain, velocity_gain
-        self.x = self.v = None
+    def __init__(self, marker_hw: tuple[int, int], radius: int = 3, degree: int = 2):
+        self.hw, self.radius, self.degree = marker_hw, radius, degree
+        self.buf: list = []      # (payload, state) awaiting their future neighbours
+        self.past: list = []     # the last ``radius`` emitted raw states, as past context
 
-    def reset(self) -> None:
-        self.x = self.v = None
+    def _smooth(self, i: int, window: list[TrackState]) -> TrackState:
+        s = window[i]
+        if not s.visible or self.radius == 0:
+            return s
+        hm, wm = self.hw
+        corners = [marker_corners(w.homography, hm, wm) if w.visible else None for w in window]
+        lo = i
+        while lo > 0 and self._joined(corners[lo - 1], corners[lo], window[lo]):
+            lo -= 1
+        hi = i
+        while hi < len(window) - 1 and self._joined(corners[hi], corners[hi + 1], window[hi + 1]):
+            hi += 1
+        if hi - lo < 2:
+            return s
+        pts = np.stack([c.reshape(-1) for c in corners[lo:hi + 1]])
+        t = np.arange(lo, hi + 1) - i
+        smooth = _fit_centre(t, pts, self.degree).reshape(4, 2)
+        raw = pts[i - lo].reshape(4, 2)
+        D = cv2.getPerspectiveTransform(raw.astype(np.float32), smooth.astype(np.float32))
+        H = D @ s.homography
+        m = None if s.map is None else apply_homography(D, s.map).astype(np.float32)
+        return replace(s, homography=H / H[2, 2], map=m)
 
-    def __call__(self, z: np.ndarray) -> np.ndarray:
-        if self.x is None:
-            self.x = z.copy()
-            return z
-        if self.v is None:
-            self.v, self.x = z - self.x, z.copy()
-            return z
-        pred = self.x + self.v
-        r = z - pred
-        gain = np.clip(np.abs(r) / (3 * self.noise), self.min_gain, 1.0)
-        self.x = pred + gain * r
-        self.v = self.v + self.velocity_gain * gain * r
-        return self.x.copy()
+    @staticmethod
+    def _joined(a, b, later: TrackState) -> bool:
+        """Whether two consecutive frames belong to one run: both seen, no re-acquisition
+        between them, and no jump (a cut) of more than a fifth of the marker's size."""
+        if a is None or b is None or later.reacquired:
+            return False
+        size = np.linalg.norm(a[2] - a[0])
+        return float(np.abs(b - a).max()) < max(30.0, 0.2 * size)
+
+    def push(self, payload, state: TrackState) -> list:
+        """Add the next frame's raw state; returns the ``(payload, smoothed state)`` pairs that
+        are now final (one per call once the lag is filled)."""
+        self.buf.append((payload, state))
+        if len(self.buf) <= self.radius:
+            return []
+        return [self._emit()]
+
+    def _emit(self):
+        window = self.past + [st for _, st in self.buf]
+        i = len(self.past)
+        payload, raw = self.buf.pop(0)
+        out = (payload, self._smooth(i, window[: i + 1 + self.radius]))
+        self.past = (self.past + [raw])[-self.radius:] if self.radius else []
+        return out
+
+    def flush(self) -> list:
+        """The remaining pairs at the end of the stream."""
+        out = []
+        while self.buf:
+            out.append(self._emit())
+        return out
+
+
+def smoothed(pairs, marker_hw: tuple[int, int], config: "TrackerConfig"):
+    """Yield ``(payload, state)`` in order with the states smoothed (see Smoother)."""
+    sm = Smoother(marker_hw, config.smooth_radius if config.smooth else 0, config.smooth_degree)
+    for payload, state in pairs:
+        yield from sm.push(payload, state)
+    yield from sm.flush()
 
 
 def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
@@ -111,7 +162,6 @@ class MarkerTracker:
         self.matcher, self.marker, self.cfg = matcher, marker, config
         self.fps = fps
         self.warm = _accepts_init(matcher)
-        self.filter = CornerFilter(config.corner_noise, config.min_gain, config.velocity_gain)
         self.prev: Correspondence | None = None
         self.alpha = 1.0 if shown else 0.0
         self.index = -1
@@ -137,23 +187,13 @@ class MarkerTracker:
         seen, mean = self._seen(c)
         if not seen:
             self.prev = None
-            self.filter.reset()
             self.alpha = 0.0
             return TrackState(self.index, None, None, None, False, 0.0, mean, reacquired)
-        if reacquired and self.prev is None:
-            self.filter.reset()
         self.prev = c
         hm, wm = self.marker.shape[:2]
         H, m = c.homography, c.map
         if _is_planar(c):
             m = None  # nothing beyond the homography: compositing can skip the dense inversion
-        if self.cfg.smooth:
-            raw = marker_corners(H, hm, wm)
-            smooth = self.filter(raw.reshape(-1)).reshape(4, 2)
-            D = cv2.getPerspectiveTransform(raw.astype(np.float32), smooth.astype(np.float32))
-            H = D @ H
-            if m is not None:
-                m = apply_homography(D, m).astype(np.float32)
         step = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
         # confidence of 0.5 and below fades an insert out; 0.8 and above shows it fully
         target = float(np.clip((mean - 0.5) / 0.3, 0.0, 1.0)) if mean < 0.8 else 1.0

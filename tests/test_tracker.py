@@ -1,0 +1,61 @@
+import cv2
+import numpy as np
+
+from markeredit.track import marker_corners
+from markeredit.tracker import Smoother, TrackState
+
+HW = (100, 150)
+
+
+def state(i, H, visible=True):
+    return TrackState(i, None, None, H if visible else None, visible, 1.0, 1.0, False)
+
+
+def pose(t):
+    src = np.float32([[-0.5, -0.5], [149.5, -0.5], [149.5, 99.5], [-0.5, 99.5]])
+    dst = src * (1 + 0.1 * np.sin(t / 5)) + [100 + 40 * np.sin(t / 7), 80 + 5 * t]
+    return cv2.getPerspectiveTransform(src, dst.astype(np.float32)).astype(np.float64)
+
+
+def run(states, radius=3):
+    sm = Smoother(HW, radius, 2)
+    out = []
+    for s in states:
+        out += sm.push(None, s)
+    return [s for _, s in out + sm.flush()]
+
+
+def errors(states, truth):
+    e = np.stack([marker_corners(s.homography, *HW) - marker_corners(t, *HW) for s, t in zip(states, truth)])
+    d2 = e[2:] - 2 * e[1:-1] + e[:-2]
+    return np.sqrt((e ** 2).sum(-1).mean()), np.sqrt((d2 ** 2).sum(-1).mean())
+
+
+def test_smoothing_reduces_error_and_jitter_without_lag():
+    rng = np.random.default_rng(0)
+    truth = [pose(t) for t in range(60)]
+    noisy = []
+    for i, H in enumerate(truth):
+        c = marker_corners(H, *HW) + rng.normal(0, 0.5, (4, 2))
+        src = marker_corners(np.eye(3), *HW)
+        noisy.append(state(i, cv2.getPerspectiveTransform(src.astype(np.float32), c.astype(np.float32))))
+    out = run(noisy)
+    assert [s.index for s in out] == list(range(60))
+    raw_rmse, raw_jit = errors(noisy, truth)
+    rmse, jit = errors(out, truth)
+    assert rmse < 0.75 * raw_rmse and jit < 0.5 * raw_jit
+
+
+def test_smooth_motion_passes_nearly_unchanged_and_cuts_are_not_blended():
+    truth = [pose(t) for t in range(20)]
+    cut = truth[:10] + [np.array([[1, 0, 300.0], [0, 1, 0], [0, 0, 1]]) @ H for H in truth[10:]]
+    out = run([state(i, H) for i, H in enumerate(cut)])
+    for s, H in zip(out, cut):
+        np.testing.assert_allclose(marker_corners(s.homography, *HW), marker_corners(H, *HW), atol=0.2)
+
+
+def test_lost_frames_pass_through():
+    truth = [pose(t) for t in range(12)]
+    states = [state(i, H, visible=i not in (5, 6)) for i, H in enumerate(truth)]
+    out = run(states)
+    assert [s.visible for s in out] == [s.visible for s in states]
