@@ -18,7 +18,7 @@ import numpy as np
 import nm_core
 from markeredit.composite import composite, fit_ad
 from markeredit.tracker import MarkerTracker
-from markeredit.video import VideoWriter, probe, read_frames
+from markeredit.video import VideoWriter, read_frames
 from nm_core.synth.flyingmarkers import render
 from nm_core.synth.pool import _skimage_photos
 from nm_core.synth.posters import make_poster

@@ -30,7 +30,6 @@ import nm_core
 from markeredit.composite import fit_ad
 from markeredit.track import marker_corners
 from markeredit.video import VideoWriter, probe, read_frames
-from nm_core.geometry import pixel_grid, sample
 from nm_core.synth.flyingmarkers import render
 from nm_core.synth.photometric import shading_field
 from nm_core.synth.pool import _skimage_photos

@@ -4,6 +4,7 @@ Every function streams: frames are decoded, processed and encoded one at a time.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import tempfile
@@ -15,12 +16,46 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-import contextlib
-
 from .composite import Layer, composite, debug_frame, fit_ad
 from .track import FrameTrack, marker_corners
 from .tracker import MarkerTracker, TrackerConfig, TrackState, smoothed
 from .video import VideoError, atomic_video, probe, read_frames
+
+
+class DiskArray:
+    """Fixed-shape records in a file, written and read with pread/pwrite.
+
+    A memory map would do the same, but its touched pages count as the process's resident
+    memory, which would then grow with the video's length.
+    """
+
+    def __init__(self, path: Path, shape: tuple[int, ...], dtype):
+        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
+        self.size = int(np.prod(self.shape)) * self.dtype.itemsize
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+
+    def __setitem__(self, i: int, a: np.ndarray) -> None:
+        os.pwrite(self.fd, np.ascontiguousarray(a, dtype=self.dtype).tobytes(), i * self.size)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return np.frombuffer(os.pread(self.fd, self.size, i * self.size), self.dtype).reshape(self.shape)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+    def __enter__(self) -> "DiskArray":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def write_npy(self, f, n: int) -> None:
+        """Stream the first ``n`` records into an open file as one ``.npy`` array."""
+        header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
+                  "shape": (n, *self.shape)}
+        np.lib.format.write_array_header_2_0(f, header)
+        for i in range(n):
+            f.write(self[i].tobytes())
 
 
 @dataclass(frozen=True)
@@ -80,21 +115,22 @@ def save_track(video: str | os.PathLike, marker: np.ndarray, matcher, output: st
     gh, gw = -(-hm // stride), -(-wm // stride)
     ins = (video, *inputs)
     tracks = []
-    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
         mm = cm = None
         if maps:
-            mm = np.lib.format.open_memmap(Path(tmp) / "maps.npy", "w+", np.float32, (info.frames, gh, gw, 2))
-            cm = np.lib.format.open_memmap(Path(tmp) / "conf.npy", "w+", np.float16, (info.frames, gh, gw))
+            mm = stack.enter_context(DiskArray(Path(tmp) / "maps.raw", (gh, gw, 2), np.float32))
+            cm = stack.enter_context(DiskArray(Path(tmp) / "conf.raw", (gh, gw), np.float16))
         for s in track_states(video, marker, matcher, config, progress):
             tracks.append(_record(s, info.fps, (hm, wm)))
             if mm is not None and s.index < info.frames:
                 if s.visible:
                     m = s.map if s.map is not None else homography_map(s.homography, hm, wm)
                     mm[s.index] = m[::stride, ::stride]
-                    cm[s.index] = s.confidence[::stride, ::stride] if s.confidence is not None else 1
+                    cm[s.index] = (s.confidence[::stride, ::stride] if s.confidence is not None
+                                   else np.ones((gh, gw)))
                 else:
-                    mm[s.index] = np.nan
-                    cm[s.index] = 0
+                    mm[s.index] = np.full((gh, gw, 2), np.nan)
+                    cm[s.index] = np.zeros((gh, gw))
         with atomic_output(output, inputs=ins, overwrite=overwrite) as t:
             t.write_text(tracks_to_json(meta, tracks))
         if csv:
@@ -102,9 +138,11 @@ def save_track(video: str | os.PathLike, marker: np.ndarray, matcher, output: st
                 t.write_text(tracks_to_csv(tracks))
         if maps:
             with atomic_output(maps, inputs=ins, overwrite=overwrite) as t, zipfile.ZipFile(t, "w") as z:
-                for name, arr in (("maps", mm), ("confidence", cm), ("stride", np.array(stride)),
-                                  ("marker_size", np.array([wm, hm]))):
+                for name, store in (("maps", mm), ("confidence", cm)):
                     with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                        store.write_npy(f, info.frames)
+                for name, arr in (("stride", np.array(stride)), ("marker_size", np.array([wm, hm]))):
+                    with z.open(f"{name}.npy", "w") as f:
                         np.lib.format.write_array(f, arr)
     return RunSummary(len(tracks), sum(t.visible for t in tracks))
 
@@ -191,12 +229,11 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
     if not 0 <= keyframe < info.frames:
         raise VideoError(f"{video}: keyframe {keyframe} is outside its {info.frames} frames")
     H, W = info.height, info.width
-    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
         before = None
         key = None
         if keyframe > 0:
-            before = np.lib.format.open_memmap(Path(tmp) / "before.npy", mode="w+", dtype=np.uint8,
-                                               shape=(keyframe, H, W, 3))
+            before = stack.enter_context(DiskArray(Path(tmp) / "before.raw", (H, W, 3), np.uint8))
         for i, frame in enumerate(read_frames(video)):
             if i < keyframe:
                 before[i] = frame
@@ -215,12 +252,11 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
         # Backward: keyframe-1 .. 0, states kept on disk by their homography and map.
         back_states: dict[int, TrackState] = {}
         if keyframe > 0:
-            maps = np.lib.format.open_memmap(Path(tmp) / "maps.npy", mode="w+", dtype=np.float32,
-                                             shape=(keyframe, h, w, 2))
+            maps = stack.enter_context(DiskArray(Path(tmp) / "maps.raw", (h, w, 2), np.float32))
             dense = np.zeros(keyframe, bool)
             tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
             tracker.update(key)
-            raw = ((i, tracker.update(np.asarray(before[i]))) for i in range(keyframe - 1, -1, -1))
+            raw = ((i, tracker.update(before[i])) for i in range(keyframe - 1, -1, -1))
             for i, s in smoothed(raw, (h, w), config):
                 dense[i] = s.map is not None
                 if dense[i]:
@@ -241,7 +277,7 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
                     return
                 for i, frame in frames:
                     b = back_states[i]
-                    yield (i, frame), TrackState(i, np.asarray(maps[i]) if dense[i] else None, None,
+                    yield (i, frame), TrackState(i, maps[i].copy() if dense[i] else None, None,
                                                  b.homography, b.visible, b.alpha, b.mean_confidence,
                                                  b.reacquired)
                     if i == keyframe - 1:
