@@ -48,13 +48,13 @@ def fit_ad(ad: np.ndarray, hm: int, wm: int, fit: str = "stretch") -> Layer:
     return Layer(rgb, alpha)
 
 
-def _roi(state: TrackState, hm: int, wm: int, H: int, W: int, pad: int = 4):
-    """The frame rectangle ``(x0, y0, x1, y1)`` that the marker can cover, or None."""
-    if state.map is not None:
-        pts = state.map[::4, ::4].reshape(-1, 2)
-        pts = np.concatenate([pts, state.map[-1, :], state.map[:, -1]])
+def _roi(m: np.ndarray | None, homography: np.ndarray, hm: int, wm: int, H: int, W: int, pad: int = 4):
+    """The frame rectangle ``(x0, y0, x1, y1)`` that the marker can cover, or None: from the
+    dense map ``m`` when given, else from the homography's corners."""
+    if m is not None:
+        pts = np.concatenate([m[::4, ::4].reshape(-1, 2), m[-1, :], m[:, -1]])
     else:
-        pts = marker_corners(state.homography, hm, wm)
+        pts = marker_corners(homography, hm, wm)
     pts = pts[np.isfinite(pts).all(1)]
     if len(pts) == 0:
         return None
@@ -74,8 +74,7 @@ def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple
     hm, wm = marker_hw
     H, W = frame_hw
     planar = planar or state.map is None
-    roi = _roi(state, hm, wm, H, W) if not planar else _roi(
-        TrackState(state.index, None, None, state.homography, True, 1, 1, False), hm, wm, H, W)
+    roi = _roi(None if planar else state.map, state.homography, hm, wm, H, W)
     if roi is None:
         return None
     x0, y0, x1, y1 = roi

@@ -31,18 +31,6 @@ def marker_corners(H: np.ndarray, hm: int, wm: int) -> np.ndarray:
     return apply_homography(H, c)
 
 
-def frame_record(index: int, fps: float, corr, marker_shape) -> FrameTrack:
-    """A FrameTrack from an nm_core Correspondence."""
-    hm, wm = marker_shape[:2]
-    vis = corr.confidence >= 0.5
-    conf = float(corr.confidence[vis].mean()) if vis.any() else 0.0
-    H = corr.homography
-    visible = H is not None and bool(vis.any())
-    return FrameTrack(index, index / fps, visible, round(conf, 4),
-                      H.tolist() if visible else None,
-                      marker_corners(H, hm, wm).round(3).tolist() if visible else None)
-
-
 def tracks_to_json(meta: dict, tracks: list[FrameTrack]) -> str:
     return json.dumps({**meta, "frames": [asdict(t) for t in tracks]}, indent=1)
 

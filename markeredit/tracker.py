@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from nm_core import Correspondence
-from nm_core.geometry import apply_homography
+from nm_core.geometry import apply_homography, pixel_grid
 
 from .track import marker_corners
 
@@ -138,8 +138,6 @@ def smoothed(pairs, marker_hw: tuple[int, int], config: "TrackerConfig"):
 
 def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
     """Whether the dense map is the homography's own (classical matchers), on a coarse grid."""
-    from nm_core.geometry import pixel_grid
-
     grid = pixel_grid(*c.map.shape[:2])[::8, ::8]
     d = np.abs(apply_homography(c.homography, grid) - c.map[::8, ::8])
     return bool(np.nanmax(d, initial=0.0) < tol)
