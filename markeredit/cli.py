@@ -50,8 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(t, "sift-h")
 
     a = sub.add_parser("insert-ad", help="replace the marker by another picture in every frame",
-                       epilog="example: markeredit insert-ad clip.mp4 --marker poster.png --ad ad.png -o out.mp4")
-    a.add_argument("video")
+                       epilog="example: markeredit insert-ad clip.mp4 --marker poster.png --ad ad.png -o out.mp4\n"
+                              "         markeredit insert-ad photo.jpg --marker cover.png --ad ad.png -o photo_ad.png")
+    a.add_argument("video", help="a video, or a photo (image in, image out)")
     a.add_argument("--marker", required=True, help="picture of the marker to replace")
     a.add_argument("--ad", required=True, help="picture to put in its place")
     a.add_argument("-o", "--output", required=True, help="output video (.mp4)")
@@ -108,7 +109,7 @@ def cmd_track(a) -> int:
 
 def _report_unseen(a, seen: int) -> int:
     if seen == 0:
-        print(f"markeredit: warning: the marker was not found in any frame of {a.video}", file=sys.stderr)
+        print(f"markeredit: warning: the marker was not found in {a.video}", file=sys.stderr)
         return 3
     return 0
 
@@ -116,10 +117,25 @@ def _report_unseen(a, seen: int) -> int:
 def cmd_insert_ad(a) -> int:
     from nm_core import load_image
 
-    from .pipeline import insert_ad
+    from .composite import debug_frame
+    from .pipeline import insert_ad, insert_ad_image, is_image
     from .video import probe
 
     marker, ad = load_image(a.marker), load_image(a.ad)
+    if is_image(a.video):  # a photo: image in, image out
+        from nm_core.images import save_image
+        from nm_core.outputs import atomic_output
+
+        photo = load_image(a.video)
+        _check_outputs(a, a.output, a.debug)
+        out, s = insert_ad_image(photo, marker, ad, _matcher(a), fit=a.fit, planar=a.planar)
+        with atomic_output(a.output, inputs=(a.video, a.marker, a.ad), overwrite=a.overwrite) as t:
+            save_image(t, out)
+        if a.debug:
+            with atomic_output(a.debug, inputs=(a.video, a.marker, a.ad), overwrite=a.overwrite) as t:
+                save_image(t, debug_frame(photo, s, marker.shape[:2], a.planar))
+        print(f"{a.video}: ad {'inserted' if s.visible else 'not inserted'} -> {a.output}")
+        return _report_unseen(a, int(s.visible))
     probe(a.video)
     _check_outputs(a, a.output, a.debug)
     r = insert_ad(a.video, marker, ad, a.output, _matcher(a), fit=a.fit, planar=a.planar, crf=a.crf,

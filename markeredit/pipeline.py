@@ -178,6 +178,21 @@ def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, outp
     return RunSummary(n, seen)
 
 
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+
+
+def is_image(path: str | os.PathLike) -> bool:
+    """Whether a path names a still image (by its suffix) rather than a video."""
+    return Path(path).suffix.lower() in IMAGE_SUFFIXES
+
+
+def insert_ad_image(image: np.ndarray, marker: np.ndarray, ad: np.ndarray, matcher, fit: str = "stretch",
+                    planar: bool = False) -> tuple[np.ndarray, TrackState]:
+    """insert-ad on one photo: ``(the photo with the ad, the marker's state in it)``."""
+    s = MarkerTracker(matcher, marker, 1.0).update(image)
+    return composite(image, fit_ad(ad, *marker.shape[:2], fit), s, planar), s
+
+
 def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | None = None,
                threshold: int = 12) -> tuple[np.ndarray, np.ndarray]:
     """What the user drew on the keyframe: ``(rgb (H, W, 3), alpha (H, W) float32)``.

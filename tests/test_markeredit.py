@@ -74,7 +74,7 @@ def test_track_marker_never_visible(clip, tmp_path):
     save_image(tmp_path / "flat.png", flat)
     r = run_cli("markeredit", "track", clip / "clip.mp4", "--marker", tmp_path / "flat.png",
                 "-o", tmp_path / "t.json", "--quiet")
-    assert r.returncode == 3 and "not found in any frame" in r.stderr
+    assert r.returncode == 3 and "not found in" in r.stderr
     assert not any(f["visible"] for f in json.loads((tmp_path / "t.json").read_text())["frames"])
 
 
@@ -176,3 +176,20 @@ def test_a_signal_midway_leaves_nothing_behind(clip, tmp_path, sig):
     assert rc == (130 if sig == "SIGINT" else 143)
     assert "Traceback" not in p.stderr.read()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_insert_ad_on_a_photo_writes_a_photo(clip, tmp_path):
+    from nm_core.images import load_image
+    from nm_core.metrics import masked_psnr
+
+    frame = render(load_image(clip / "marker.png"), BG, 3)
+    save_image(tmp_path / "photo.png", frame)
+    r = run_cli("markeredit", "insert-ad", tmp_path / "photo.png", "--marker", clip / "marker.png",
+                "--ad", clip / "ad.png", "-o", tmp_path / "out.png", "--quiet")
+    assert r.returncode == 0, r.stderr
+    out = load_image(tmp_path / "out.png")
+    twin = render(load_image(clip / "ad.png"), BG, 3)
+    inner = cv2.erode(cv2.warpPerspective(np.ones((240, 320), np.uint8), shifted(3), (320, 240)),
+                      np.ones((5, 5), np.uint8)).astype(bool)
+    y = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
+    assert masked_psnr(y(out), y(twin), inner) > 30
