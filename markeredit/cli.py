@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     a.add_argument("--fit", default="stretch", choices=("stretch", "contain", "cover"),
                    help="when the aspect ratios differ: stretch (default), contain or cover")
+    a.add_argument("--relight", default="on", choices=("on", "off"),
+                   help="give the ad the light the marker is under (default on)")
     _video_out(a)
     _common(a, "sift-h")
 
@@ -128,7 +130,8 @@ def cmd_insert_ad(a) -> int:
 
         photo = load_image(a.video)
         _check_outputs(a, a.output, a.debug)
-        out, s = insert_ad_image(photo, marker, ad, _matcher(a), fit=a.fit, planar=a.planar)
+        out, s = insert_ad_image(photo, marker, ad, _matcher(a), fit=a.fit, planar=a.planar,
+                                 relight=a.relight == "on")
         with atomic_output(a.output, inputs=(a.video, a.marker, a.ad), overwrite=a.overwrite) as t:
             save_image(t, out)
         if a.debug:
@@ -138,7 +141,8 @@ def cmd_insert_ad(a) -> int:
         return _report_unseen(a, int(s.visible))
     probe(a.video)
     _check_outputs(a, a.output, a.debug)
-    r = insert_ad(a.video, marker, ad, a.output, _matcher(a), fit=a.fit, planar=a.planar, crf=a.crf,
+    r = insert_ad(a.video, marker, ad, a.output, _matcher(a), fit=a.fit, planar=a.planar,
+                  relight=a.relight == "on", crf=a.crf,
                   overwrite=a.overwrite, progress=not a.quiet, inputs=(a.marker, a.ad), debug=a.debug)
     print(f"{a.video}: ad inserted in {r.visible} of {r.frames} frames -> {a.output}")
     return _report_unseen(a, r.visible)

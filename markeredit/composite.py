@@ -102,12 +102,27 @@ def prefilter(img: np.ndarray, scale: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma) if sigma >= 0.05 else img
 
 
+def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float) -> np.ndarray:
+    """The light on the marker: the smooth per-channel ratio of the frame to the marker as
+    printed, ``(h, w, 3)``. Normalised convolution over the covered pixels keeps the
+    background out; the ratio is blurred over ``sigma`` pixels so that texture cancels and
+    only shading and colour cast remain."""
+    w = covered.astype(np.float32)[..., None]
+    blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    num = blur(frame_roi * w)
+    den = blur(marker_roi * w)
+    gain = (num + 1.0) / (den + 1.0)
+    return np.clip(gain, 0.02, 4.0)
+
+
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
-              edge_px: float = 1.0) -> np.ndarray:
+              edge_px: float = 1.0, marker: np.ndarray | None = None) -> np.ndarray:
     """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
 
     Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
-    feathered over about ``edge_px`` frame pixels.
+    feathered over about ``edge_px`` frame pixels. With ``marker`` (the picture as printed),
+    the layer is relit: it takes the spatially varying gain and colour cast that the frame
+    shows on the marker (see ``shading``).
     """
     if not state.visible or state.alpha <= 0:
         return frame
@@ -129,9 +144,15 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     a = a * feather
     if state.confidence is not None and state.map is not None and not planar:
         a = a * np.clip(sample(state.confidence.astype(np.float32), p) * 2 - 0.5, 0, 1)
-    a = (a * state.alpha)[..., None]
     out = frame.copy()
     roi = out[y0:y1, x0:x1].astype(np.float32)
+    if marker is not None:
+        seen = sample(prefilter(marker, scale), p).astype(np.float32)
+        covered = (a > 0.99) & np.isfinite(p).all(-1)
+        if covered.any():
+            sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
+            col = col * shading(roi, seen, covered, sigma)
+    a = (a * state.alpha)[..., None]
     out[y0:y1, x0:x1] = np.clip(roi * (1 - a) + col * a + 0.5, 0, 255).astype(np.uint8)
     return out
 

@@ -155,7 +155,8 @@ def _debug_writer(debug, info, inputs, overwrite, crf):
 
 
 def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, output: str | os.PathLike,
-              matcher, fit: str = "stretch", planar: bool = False, crf: int = 18, overwrite: bool = False,
+              matcher, fit: str = "stretch", planar: bool = False, relight: bool = True, crf: int = 18,
+              overwrite: bool = False,
               config: TrackerConfig = TrackerConfig(), progress: bool = True,
               inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
     """Replace the marker by the ad in every frame where it is visible; other frames pass
@@ -172,7 +173,7 @@ def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, outp
         for frame, s in smoothed(((f, tracker.update(f)) for f in frames), marker.shape[:2], config):
             seen += s.visible
             n += 1
-            w.write(composite(frame, layer, s, planar))
+            w.write(composite(frame, layer, s, planar, marker=marker if relight else None))
             if dbg is not None:
                 dbg.write(debug_frame(frame, s, marker.shape[:2], planar))
     return RunSummary(n, seen)
@@ -187,10 +188,11 @@ def is_image(path: str | os.PathLike) -> bool:
 
 
 def insert_ad_image(image: np.ndarray, marker: np.ndarray, ad: np.ndarray, matcher, fit: str = "stretch",
-                    planar: bool = False) -> tuple[np.ndarray, TrackState]:
+                    planar: bool = False, relight: bool = True) -> tuple[np.ndarray, TrackState]:
     """insert-ad on one photo: ``(the photo with the ad, the marker's state in it)``."""
     s = MarkerTracker(matcher, marker, 1.0).update(image)
-    return composite(image, fit_ad(ad, *marker.shape[:2], fit), s, planar), s
+    layer = fit_ad(ad, *marker.shape[:2], fit)
+    return composite(image, layer, s, planar, marker=marker if relight else None), s
 
 
 def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | None = None,
