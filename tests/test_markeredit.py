@@ -193,3 +193,23 @@ def test_insert_ad_on_a_photo_writes_a_photo(clip, tmp_path):
                       np.ones((5, 5), np.uint8)).astype(bool)
     y = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
     assert masked_psnr(y(out), y(twin), inner) > 30
+
+
+def test_the_ad_takes_the_light_on_the_marker(clip, tmp_path):
+    from nm_core.images import load_image
+    from nm_core.metrics import masked_psnr
+
+    ramp = np.linspace(0.25, 0.45, 320, dtype=np.float32)[None, :, None]   # dim, brighter to the right
+    dim = lambda im: np.clip(im * ramp + 0.5, 0, 255).astype(np.uint8)
+    save_image(tmp_path / "dark.png", dim(render(load_image(clip / "marker.png"), BG, 2)))
+    twin = dim(render(load_image(clip / "ad.png"), BG, 2))
+    inner = cv2.erode(cv2.warpPerspective(np.ones((240, 320), np.uint8), shifted(2), (320, 240)),
+                      np.ones((9, 9), np.uint8)).astype(bool)
+    scores = {}
+    for mode in ("on", "off"):
+        out = tmp_path / f"{mode}.png"
+        r = run_cli("markeredit", "insert-ad", tmp_path / "dark.png", "--marker", clip / "marker.png",
+                    "--ad", clip / "ad.png", "-o", out, "--relight", mode, "--quiet")
+        assert r.returncode == 0, r.stderr
+        scores[mode] = masked_psnr(load_image(out), twin, inner)
+    assert scores["on"] > 30 and scores["off"] < 20, scores
