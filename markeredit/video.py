@@ -36,12 +36,14 @@ class VideoInfo:
         return Fraction(self.fps).limit_denominator(1001)
 
 
-def _has_audio(path: str) -> bool:
+def _streams(path: str) -> tuple[bool, bool]:
+    """Whether the file has ``(a video stream, an audio stream)``, from ffmpeg's report."""
     import imageio_ffmpeg
 
     r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", path],
                        capture_output=True, text=True, errors="replace")
-    return re.search(r"Stream #\S+.*: Audio:", r.stderr) is not None
+    has = lambda kind: re.search(rf"Stream #\S+.*: {kind}:", r.stderr) is not None
+    return has("Video"), has("Audio")
 
 
 def probe(path: str | os.PathLike) -> VideoInfo:
@@ -53,6 +55,9 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         raise VideoError(f"{p}: no such file")
     if p.stat().st_size == 0:
         raise VideoError(f"{p}: file is empty")
+    video, audio = _streams(str(p))
+    if not video:
+        raise VideoError(f"{p}: not a readable video (no video stream)")
     gen = imageio_ffmpeg.read_frames(str(p))
     try:
         meta = next(gen)
@@ -68,7 +73,7 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         raise VideoError(f"{p}: video has no frames")
     w, h = meta["size"]
     return VideoInfo(str(p), int(w), int(h), float(meta["fps"]), float(meta.get("duration") or 0),
-                     int(n), _has_audio(str(p)))
+                     int(n), audio)
 
 
 def read_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:

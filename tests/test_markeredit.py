@@ -213,3 +213,18 @@ def test_the_ad_takes_the_light_on_the_marker(clip, tmp_path):
         assert r.returncode == 0, r.stderr
         scores[mode] = masked_psnr(load_image(out), twin, inner)
     assert scores["on"] > 30 and scores["off"] < 20, scores
+
+
+def test_videos_without_frames_or_cut_short(clip, tmp_path):
+    ff = imageio_ffmpeg.get_ffmpeg_exe()
+    subprocess.run([ff, "-y", "-loglevel", "error", "-i", str(clip / "tone.m4a"), "-c:a", "copy",
+                    str(tmp_path / "sound.mp4")], check=True)
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    data = (clip / "clip.mp4").read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[: len(data) // 3])
+    for name, words in (("sound.mp4", "no video stream"), ("empty.mp4", "file is empty"),
+                        ("cut.mp4", "cut.mp4")):
+        r = run_cli("markeredit", "insert-ad", tmp_path / name, "--marker", clip / "marker.png",
+                    "--ad", clip / "ad.png", "-o", tmp_path / f"out_{name}", "--quiet")
+        assert_clean_error(r, words)
+        assert not (tmp_path / f"out_{name}").exists()
