@@ -93,7 +93,7 @@ def main() -> None:
             s = tracker.update(frame)
             t2 = time.perf_counter()
             t["match + track"] += t2 - t1
-            o = composite(frame, layer, s)
+            o = composite(frame, layer, s, marker=poster)  # relit, as insert-ad does by default
             t3 = time.perf_counter()
             t["composite"] += t3 - t2
             wr.write(o)
