@@ -120,7 +120,9 @@ def cmd_insert_ad(a) -> int:
     from nm_core import load_image
 
     from .composite import debug_frame
-    from .pipeline import insert_ad, insert_ad_image, is_image
+    from nm_core.images import is_image
+
+    from .pipeline import insert_ad, insert_ad_image
     from .video import probe
 
     marker, ad = load_image(a.marker), load_image(a.ad)

@@ -179,14 +179,6 @@ def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, outp
     return RunSummary(n, seen)
 
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
-
-
-def is_image(path: str | os.PathLike) -> bool:
-    """Whether a path names a still image (by its suffix) rather than a video."""
-    return Path(path).suffix.lower() in IMAGE_SUFFIXES
-
-
 def insert_ad_image(image: np.ndarray, marker: np.ndarray, ad: np.ndarray, matcher, fit: str = "stretch",
                     planar: bool = False, relight: bool = True) -> tuple[np.ndarray, TrackState]:
     """insert-ad on one photo: ``(the photo with the ad, the marker's state in it)``."""

@@ -8,6 +8,14 @@ import cv2
 import numpy as np
 
 
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"})
+
+
+def is_image(path: str | os.PathLike) -> bool:
+    """Whether a path names a still image by its suffix (rather than a video)."""
+    return Path(path).suffix.lower() in IMAGE_SUFFIXES
+
+
 class ImageError(ValueError):
     """An image file that cannot be read or written; the message names the file."""
 

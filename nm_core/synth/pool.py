@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..images import ImageError, load_image, to_rgb8
+from ..images import ImageError, is_image, load_image, to_rgb8
 from .posters import make_poster
 
 # chelsea and cat are the same photo: only one is used.
@@ -23,7 +23,6 @@ _PHOTOS = {
               "hubble_deep_field", "logo", "moon", "retina", "text", "page"),
     "test": ("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"),
 }
-_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp"}
 
 
 @lru_cache(maxsize=2)
@@ -60,7 +59,7 @@ class ImagePool:
             if not folder.is_dir():
                 raise ImageError(f"{folder}: image folder does not exist")
             self.split = None
-            self.files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in _IMAGE_SUFFIXES)
+            self.files = sorted(p for p in folder.rglob("*") if is_image(p))
             if not self.files:
                 raise ImageError(f"{folder}: no images found")
             self.photos = []
