@@ -194,7 +194,7 @@ def main() -> None:
                        "-o", d / "insert.mp4", "--method", args.method, "--overwrite", "--quiet")
         tsecs = run_cli("track", d / "video.mp4", "--marker", d / "poster.png", "-o", d / "track.json",
                         "--method", args.method, "--overwrite", "--quiet")
-        frames = json.loads((d / "track.json").read_text())["frames"]
+        frames = json.loads((d / "track.json").read_text())["tracks"][0]["frames"]
         vis = np.array([f["visible"] for f in frames])
         corners = np.array([f["corners"] if f["visible"] else [[np.nan] * 2] * 4 for f in frames], float)
         r = score(d / "insert.mp4", d, corners, vis, secs)

@@ -7,6 +7,7 @@ import sys
 EXAMPLES = """examples:
   markeredit track clip.mp4 --marker poster.png -o track.json --csv corners.csv
   markeredit insert-ad clip.mp4 --marker poster.png --ad my_ad.png -o out.mp4 --fit cover
+  markeredit insert-ad clip.mp4 --marker a.png --ad a_ad.png --marker b.png --ad b_ad.png -o out.mp4
   markeredit propagate clip.mp4 --marker frame0_edited.png --keyframe 0 -o out.mp4
 """
 
@@ -30,7 +31,12 @@ def _common(p: argparse.ArgumentParser, default_method: str) -> None:
 def _video_out(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crf", type=int, default=18, help="H.264 quality, 0 (lossless) to 51 (default 18)")
     p.add_argument("--planar", action="store_true", help="follow the homography only, not bends")
-    p.add_argument("--debug", help="also write a debug video: tracked outline, confidence, frame number")
+    p.add_argument("--debug", help="also write a debug video: tracked outline, confidence, "
+                   "occlusion matte, frame number")
+    p.add_argument("--relight", default="on", choices=("on", "off"),
+                   help="give the insert the light the marker is under (default on)")
+    p.add_argument("--occlusion", default="on", choices=("on", "off"),
+                   help="keep what covers the marker in front of the insert (default on)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,9 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("track", help="export the marker's position in every frame",
-                       epilog="example: markeredit track clip.mp4 --marker poster.png -o track.json")
-    t.add_argument("video")
-    t.add_argument("--marker", required=True, help="picture of the marker")
+                       epilog="example: markeredit track clip.mp4 --marker poster.png -o track.json\n"
+                              "         markeredit track clip.mp4 --marker a.png --marker b.png -o track.json\n"
+                              "         markeredit track photo.jpg --marker cover.png -o track.json")
+    t.add_argument("video", help="a video, or a photo")
+    t.add_argument("--marker", required=True, action="append",
+                   help="picture of the marker; repeat it to track several")
     t.add_argument("-o", "--output", required=True, help="track file (.json)")
     t.add_argument("--csv", help="also write corner pins as CSV")
     t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
@@ -53,23 +62,24 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="example: markeredit insert-ad clip.mp4 --marker poster.png --ad ad.png -o out.mp4\n"
                               "         markeredit insert-ad photo.jpg --marker cover.png --ad ad.png -o photo_ad.png")
     a.add_argument("video", help="a video, or a photo (image in, image out)")
-    a.add_argument("--marker", required=True, help="picture of the marker to replace")
-    a.add_argument("--ad", required=True, help="picture to put in its place")
-    a.add_argument("-o", "--output", required=True, help="output video (.mp4)")
+    a.add_argument("--marker", required=True, action="append",
+                   help="picture of the marker to replace; repeat --marker/--ad pairs for several")
+    a.add_argument("--ad", required=True, action="append", help="picture to put in its place")
+    a.add_argument("-o", "--output", required=True, help="output video (.mp4), or image for a photo")
     a.add_argument("--fit", default="stretch", choices=("stretch", "contain", "cover"),
                    help="when the aspect ratios differ: stretch (default), contain or cover")
-    a.add_argument("--relight", default="on", choices=("on", "off"),
-                   help="give the ad the light the marker is under (default on)")
     _video_out(a)
     _common(a, "sift-h")
 
     g = sub.add_parser("propagate", help="carry an edit of one frame to the whole video",
                        epilog="example: markeredit propagate clip.mp4 --marker frame0_edited.png -o out.mp4")
     g.add_argument("video")
-    g.add_argument("--marker", required=True,
-                   help="frame N after editing, or an RGBA layer of the frame's size")
+    g.add_argument("--marker", required=True, action="append",
+                   help="frame N after editing, or an RGBA layer of the frame's size; repeat it "
+                        "for edits on surfaces that move apart")
     g.add_argument("--keyframe", type=int, default=0, help="the edited frame's index (default 0)")
-    g.add_argument("--region", type=_region, help="x,y,w,h of the surface to track (default: around the edit)")
+    g.add_argument("--region", type=_region, action="append",
+                   help="x,y,w,h of the surface to track (default: around the edit); one per --marker")
     g.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     _video_out(g)
     _common(g, "sift-h")
@@ -87,67 +97,83 @@ def _check_outputs(a, *outs):
 
     for o in outs:
         if o:
-            check_output(o, inputs=(a.video, a.marker, getattr(a, "ad", None)), overwrite=a.overwrite)
+            check_output(o, inputs=(a.video, *a.marker, *(getattr(a, "ad", None) or ())),
+                         overwrite=a.overwrite)
+
+
+def _report(a, verb: str, visible: list[int], frames: int, output: str) -> int:
+    """One line per marker; exit 3 (with a warning) when a marker was never found."""
+    many = len(a.marker) > 1
+    for name, seen in zip(a.marker, visible):
+        who = f" {name}:" if many else ""
+        print(f"{a.video}:{who} {verb} {seen} of {frames} {'frames' if frames != 1 else 'frame'} -> {output}")
+    missing = [name for name, seen in zip(a.marker, visible) if seen == 0]
+    for name in missing:
+        print(f"markeredit: warning: the marker {name} was not found in {a.video}", file=sys.stderr)
+    return 3 if missing else 0
 
 
 def cmd_track(a) -> int:
     from nm_core import load_image
+    from nm_core.images import is_image
 
-    from .pipeline import save_track
-    from .video import probe
+    from .pipeline import save_track, save_track_image
 
-    marker = load_image(a.marker)
-    info = probe(a.video)
+    markers = [load_image(m) for m in a.marker]
+    photo = is_image(a.video)
+    if photo:
+        image = load_image(a.video)
+        fps, (w, h) = 1.0, image.shape[1::-1]
+    else:
+        from .video import probe
+
+        info = probe(a.video)
+        fps, w, h = info.fps, info.width, info.height
     _check_outputs(a, a.output, a.csv, a.maps)
-    meta = {"video": a.video, "marker": a.marker, "method": a.method, "fps": info.fps,
-            "size": [info.width, info.height], "marker_size": [marker.shape[1], marker.shape[0]],
+    meta = {"video": a.video, "method": a.method, "fps": fps, "size": [w, h],
             "convention": "pixel centres at integer coordinates, x right, y down; "
                           "homography maps marker pixels to frame pixels"}
-    r = save_track(a.video, marker, _matcher(a), a.output, meta, csv=a.csv, maps=a.maps, stride=a.stride,
-                   overwrite=a.overwrite, progress=not a.quiet, inputs=(a.marker,))
-    print(f"{a.video}: marker visible in {r.visible} of {r.frames} frames -> {a.output}")
-    return _report_unseen(a, r.visible)
-
-
-def _report_unseen(a, seen: int) -> int:
-    if seen == 0:
-        print(f"markeredit: warning: the marker was not found in {a.video}", file=sys.stderr)
-        return 3
-    return 0
+    kw = dict(names=a.marker, csv=a.csv, maps=a.maps, stride=a.stride, overwrite=a.overwrite,
+              inputs=tuple(a.marker))
+    if photo:
+        kw["inputs"] = (a.video, *a.marker)
+        r = save_track_image(image, markers, _matcher(a), a.output, meta, **kw)
+    else:
+        r = save_track(a.video, markers, _matcher(a), a.output, meta, progress=not a.quiet, **kw)
+    return _report(a, "marker visible in", r.visible, r.frames, a.output)
 
 
 def cmd_insert_ad(a) -> int:
     from nm_core import load_image
-
-    from .composite import debug_frame
     from nm_core.images import is_image
 
     from .pipeline import insert_ad, insert_ad_image
-    from .video import probe
 
-    marker, ad = load_image(a.marker), load_image(a.ad)
+    if len(a.marker) != len(a.ad):
+        raise ValueError(f"give one --ad per --marker ({len(a.marker)} markers, {len(a.ad)} ads)")
+    markers, ads = [load_image(m) for m in a.marker], [load_image(x) for x in a.ad]
+    opts = dict(fit=a.fit, planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on")
     if is_image(a.video):  # a photo: image in, image out
         from nm_core.images import save_image
         from nm_core.outputs import atomic_output
 
         photo = load_image(a.video)
         _check_outputs(a, a.output, a.debug)
-        out, s = insert_ad_image(photo, marker, ad, _matcher(a), fit=a.fit, planar=a.planar,
-                                 relight=a.relight == "on")
-        with atomic_output(a.output, inputs=(a.video, a.marker, a.ad), overwrite=a.overwrite) as t:
+        out, states, view = insert_ad_image(photo, markers, ads, _matcher(a), **opts)
+        ins = (a.video, *a.marker, *a.ad)
+        with atomic_output(a.output, inputs=ins, overwrite=a.overwrite) as t:
             save_image(t, out)
         if a.debug:
-            with atomic_output(a.debug, inputs=(a.video, a.marker, a.ad), overwrite=a.overwrite) as t:
-                save_image(t, debug_frame(photo, s, marker.shape[:2], a.planar))
-        print(f"{a.video}: ad {'inserted' if s.visible else 'not inserted'} -> {a.output}")
-        return _report_unseen(a, int(s.visible))
+            with atomic_output(a.debug, inputs=ins, overwrite=a.overwrite) as t:
+                save_image(t, view)
+        return _report(a, "ad inserted in", [int(s.visible) for s in states], 1, a.output)
+    from .video import probe
+
     probe(a.video)
     _check_outputs(a, a.output, a.debug)
-    r = insert_ad(a.video, marker, ad, a.output, _matcher(a), fit=a.fit, planar=a.planar,
-                  relight=a.relight == "on", crf=a.crf,
-                  overwrite=a.overwrite, progress=not a.quiet, inputs=(a.marker, a.ad), debug=a.debug)
-    print(f"{a.video}: ad inserted in {r.visible} of {r.frames} frames -> {a.output}")
-    return _report_unseen(a, r.visible)
+    r = insert_ad(a.video, markers, ads, a.output, _matcher(a), crf=a.crf, overwrite=a.overwrite,
+                  progress=not a.quiet, inputs=(*a.marker, *a.ad), debug=a.debug, **opts)
+    return _report(a, "ad inserted in", r.visible, r.frames, a.output)
 
 
 def cmd_propagate(a) -> int:
@@ -156,14 +182,17 @@ def cmd_propagate(a) -> int:
     from .pipeline import propagate
     from .video import probe
 
-    rgb, alpha = load_layer(a.marker)
+    if a.region and len(a.region) != len(a.marker):
+        raise ValueError(f"give one --region per --marker, or none ({len(a.marker)} edits, "
+                         f"{len(a.region)} regions)")
+    edits = [load_layer(m) for m in a.marker]
     probe(a.video)
     _check_outputs(a, a.output, a.debug)
-    r = propagate(a.video, rgb, a.output, _matcher(a), keyframe=a.keyframe, edit_alpha=alpha,
-                  region=a.region, planar=a.planar, crf=a.crf, overwrite=a.overwrite,
-                  progress=not a.quiet, inputs=(a.marker,), debug=a.debug)
-    print(f"{a.video}: edit carried to {r.visible} of {r.frames} frames -> {a.output}")
-    return _report_unseen(a, r.visible)
+    r = propagate(a.video, edits, a.output, _matcher(a), keyframe=a.keyframe, regions=a.region,
+                  planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on",
+                  crf=a.crf, overwrite=a.overwrite, progress=not a.quiet, inputs=tuple(a.marker),
+                  debug=a.debug)
+    return _report(a, "edit carried to", r.visible, r.frames, a.output)
 
 
 COMMANDS = {"track": cmd_track, "insert-ad": cmd_insert_ad, "propagate": cmd_propagate}

@@ -12,6 +12,7 @@ import numpy as np
 
 from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample
 
+from .occlusion import OcclusionMatte
 from .tracker import TrackState
 from .track import marker_corners
 
@@ -116,15 +117,21 @@ def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, 
 
 
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
-              edge_px: float = 1.0, marker: np.ndarray | None = None) -> np.ndarray:
+              edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
+              occlusion: OcclusionMatte | None = None) -> np.ndarray:
     """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
 
     Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
-    feathered over about ``edge_px`` frame pixels. With ``marker`` (the picture as printed),
-    the layer is relit: it takes the spatially varying gain and colour cast that the frame
-    shows on the marker (see ``shading``).
+    feathered over about ``edge_px`` frame pixels. With ``marker`` (the picture as printed):
+    if ``relight``, the layer takes the spatially varying gain and colour cast that the frame
+    shows on the marker (see ``shading``); with ``occlusion``, whatever covers the marker
+    stays in front of the layer (see ``occlusion.OcclusionMatte``).
     """
+    if occlusion is not None:
+        occlusion.last = None
     if not state.visible or state.alpha <= 0:
+        if occlusion is not None:
+            occlusion.reset()
         return frame
     hm, wm = layer.alpha.shape
     got = marker_coords(state, (hm, wm), frame.shape[:2], planar)
@@ -146,20 +153,30 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         a = a * np.clip(sample(state.confidence.astype(np.float32), p) * 2 - 0.5, 0, 1)
     out = frame.copy()
     roi = out[y0:y1, x0:x1].astype(np.float32)
-    if marker is not None:
+    if marker is not None and (relight or occlusion is not None):
         seen = sample(prefilter(marker, scale), p).astype(np.float32)
         covered = (a > 0.99) & np.isfinite(p).all(-1)
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
-            col = col * shading(roi, seen, covered, sigma)
+            gain = shading(roi, seen, covered, sigma)
+            if occlusion is not None:
+                # Light measured on what is plainly the marker, then the matte against it.
+                rough = np.abs(roi - seen * gain).max(-1) > 3 * occlusion.cfg.noise
+                if (covered & ~rough).any():
+                    gain = shading(roi, seen, covered & ~rough, sigma)
+                a = a * (1 - occlusion((x0, y0, x1, y1), roi, seen * gain, p))
+            if relight:
+                col = col * gain
     a = (a * state.alpha)[..., None]
     out[y0:y1, x0:x1] = np.clip(roi * (1 - a) + col * a + 0.5, 0, 255).astype(np.uint8)
     return out
 
 
-def debug_frame(frame: np.ndarray, state: TrackState, marker_hw: tuple[int, int], planar: bool = False) -> np.ndarray:
+def debug_frame(frame: np.ndarray, state: TrackState, marker_hw: tuple[int, int], planar: bool = False,
+                occlusion: OcclusionMatte | None = None, row: int = 0) -> np.ndarray:
     """The frame as the tracker saw it: the tracked outline (green, or red text when lost),
-    the confidence as a heat map over the marker, and the frame number."""
+    the confidence as a heat map over the marker, the occlusion matte (magenta) and the
+    frame number. row: the label's line, one per marker."""
     out = frame.copy()
     hm, wm = marker_hw
     if state.visible:
@@ -172,6 +189,11 @@ def debug_frame(frame: np.ndarray, state: TrackState, marker_hw: tuple[int, int]
             m = np.isfinite(p).all(-1)[..., None]
             roi = out[y0:y1, x0:x1]
             out[y0:y1, x0:x1] = np.where(m, (0.6 * roi + 0.4 * heat).astype(np.uint8), roi)
+        if occlusion is not None and occlusion.last is not None:
+            (x0, y0, x1, y1), matte = occlusion.last
+            roi = out[y0:y1, x0:x1].astype(np.float32)
+            k = 0.7 * matte[..., None]
+            out[y0:y1, x0:x1] = (roi * (1 - k) + np.float32([255, 0, 255]) * k).astype(np.uint8)
         pts = np.round(marker_corners(state.homography, hm, wm)).astype(np.int32)
         cv2.polylines(out, [pts], True, (0, 255, 0), 2, cv2.LINE_AA)
         label = f"#{state.index}  conf {state.mean_confidence:.2f}  alpha {state.alpha:.2f}"
@@ -179,7 +201,10 @@ def debug_frame(frame: np.ndarray, state: TrackState, marker_hw: tuple[int, int]
             label += "  reacquired"
     else:
         label = f"#{state.index}  marker lost"
+    if row:
+        label = f"marker {row}: " + label.split("  ", 1)[-1]
     color = (255, 255, 255) if state.visible else (255, 60, 60)
-    cv2.putText(out, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA)
+    y = 22 + 20 * row
+    cv2.putText(out, label, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, label, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA)
     return out

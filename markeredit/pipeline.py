@@ -10,15 +10,16 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Iterator, Sequence
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
 from .composite import Layer, composite, debug_frame, fit_ad
+from .occlusion import OcclusionMatte
 from .track import FrameTrack, marker_corners
-from .tracker import MarkerTracker, TrackerConfig, TrackState, smoothed
+from .tracker import MarkerTracker, TrackerConfig, TrackState, track_many
 from .video import VideoError, atomic_video, probe, read_frames
 
 
@@ -60,10 +61,10 @@ class DiskArray:
 
 @dataclass(frozen=True)
 class RunSummary:
-    """What a command did: frames processed and the frames where the marker was seen."""
+    """What a command did: frames processed and, per marker, the frames where it was seen."""
 
     frames: int
-    visible: int
+    visible: list[int]
 
 
 def _record(state: TrackState, fps: float, marker_hw) -> FrameTrack:
@@ -74,34 +75,37 @@ def _record(state: TrackState, fps: float, marker_hw) -> FrameTrack:
                       state.homography.tolist(), marker_corners(state.homography, hm, wm).round(3).tolist())
 
 
-def track_states(video: str | os.PathLike, marker: np.ndarray, matcher,
-                 config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[TrackState]:
-    """Yield the tracker's state in every frame of ``video`` (one frame in memory at a time)."""
+def track_states(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
+                 config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[list[TrackState]]:
+    """Yield, for every frame of ``video``, each marker's state (one frame in memory at a time)."""
     info = probe(video)
-    tracker = MarkerTracker(matcher, marker, info.fps, config)
+    trackers = [MarkerTracker(matcher, m, info.fps, config) for m in markers]
     frames = tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress)
-    for _, s in smoothed(((None, tracker.update(f)) for f in frames), marker.shape[:2], config):
-        yield s
+    for _, states in track_many(((None, f) for f in frames), trackers, config):
+        yield states
 
 
-def track_video(video: str | os.PathLike, marker: np.ndarray, matcher,
-                config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[FrameTrack]:
-    """Yield one FrameTrack per frame of ``video``."""
+def track_video(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
+                config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[list[FrameTrack]]:
+    """Yield, for every frame of ``video``, one FrameTrack per marker."""
     fps = probe(video).fps
-    for s in track_states(video, marker, matcher, config, progress):
-        yield _record(s, fps, marker.shape[:2])
+    for states in track_states(video, markers, matcher, config, progress):
+        yield [_record(s, fps, m.shape[:2]) for s, m in zip(states, markers)]
 
 
-def save_track(video: str | os.PathLike, marker: np.ndarray, matcher, output: str | os.PathLike,
-               meta: dict, csv: str | os.PathLike | None = None, maps: str | os.PathLike | None = None,
-               stride: int = 8, overwrite: bool = False, config: TrackerConfig = TrackerConfig(),
-               progress: bool = True, inputs: tuple = ()) -> RunSummary:
-    """Track and write the track file, and optionally corner pins (CSV) and the dense maps.
+def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher, output: str | os.PathLike,
+               meta: dict, names: Sequence[str] | None = None, csv: str | os.PathLike | None = None,
+               maps: str | os.PathLike | None = None, stride: int = 8, overwrite: bool = False,
+               config: TrackerConfig = TrackerConfig(), progress: bool = True,
+               inputs: tuple = ()) -> RunSummary:
+    """Track every marker and write the track file (one track per marker), and optionally
+    corner pins (CSV) and the dense maps.
 
-    maps: an ``.npz`` with ``maps`` float32 ``(frames, ceil(Hm/stride), ceil(Wm/stride), 2)``
-    (frame pixels of the marker pixels ``(stride*j, stride*i)``, NaN where not visible),
-    ``confidence`` float16 of the same grid, ``stride`` and ``marker_size`` (w, h). Written
-    frame by frame to disk, so memory does not grow with the video.
+    maps: an ``.npz`` holding, for marker ``k``, ``maps_k`` float32 ``(frames, ceil(Hm/stride),
+    ceil(Wm/stride), 2)`` (frame pixels of the marker pixels ``(stride*j, stride*i)``, NaN
+    where not visible), ``confidence_k`` float16 of the same grid and ``marker_size_k``
+    (w, h); and ``stride``. Written frame by frame to disk, so memory does not grow with the
+    video.
     """
     import zipfile
 
@@ -111,40 +115,86 @@ def save_track(video: str | os.PathLike, marker: np.ndarray, matcher, output: st
     from .track import tracks_to_csv, tracks_to_json
 
     info = probe(video)
-    hm, wm = marker.shape[:2]
-    gh, gw = -(-hm // stride), -(-wm // stride)
+    names = list(names or [f"marker {k}" for k in range(len(markers))])
+    grids = [(-(-m.shape[0] // stride), -(-m.shape[1] // stride)) for m in markers]
     ins = (video, *inputs)
-    tracks = []
+    tracks: list[list[FrameTrack]] = [[] for _ in markers]
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
-        mm = cm = None
+        stores = []
         if maps:
-            mm = stack.enter_context(DiskArray(Path(tmp) / "maps.raw", (gh, gw, 2), np.float32))
-            cm = stack.enter_context(DiskArray(Path(tmp) / "conf.raw", (gh, gw), np.float16))
-        for s in track_states(video, marker, matcher, config, progress):
-            tracks.append(_record(s, info.fps, (hm, wm)))
-            if mm is not None and s.index < info.frames:
+            stores = [(stack.enter_context(DiskArray(Path(tmp) / f"maps{k}.raw", (gh, gw, 2), np.float32)),
+                       stack.enter_context(DiskArray(Path(tmp) / f"conf{k}.raw", (gh, gw), np.float16)))
+                      for k, (gh, gw) in enumerate(grids)]
+        for states in track_states(video, markers, matcher, config, progress):
+            for k, (s, marker) in enumerate(zip(states, markers)):
+                hm, wm = marker.shape[:2]
+                tracks[k].append(_record(s, info.fps, (hm, wm)))
+                if not stores or s.index >= info.frames:
+                    continue
+                mm, cm = stores[k]
                 if s.visible:
                     m = s.map if s.map is not None else homography_map(s.homography, hm, wm)
                     mm[s.index] = m[::stride, ::stride]
                     cm[s.index] = (s.confidence[::stride, ::stride] if s.confidence is not None
-                                   else np.ones((gh, gw)))
+                                   else np.ones(grids[k]))
                 else:
-                    mm[s.index] = np.full((gh, gw, 2), np.nan)
-                    cm[s.index] = np.zeros((gh, gw))
+                    mm[s.index] = np.full((*grids[k], 2), np.nan)
+                    cm[s.index] = np.zeros(grids[k])
+        sizes = [[m.shape[1], m.shape[0]] for m in markers]
         with atomic_output(output, inputs=ins, overwrite=overwrite) as t:
-            t.write_text(tracks_to_json(meta, tracks))
+            t.write_text(tracks_to_json(meta, names, sizes, tracks))
         if csv:
             with atomic_output(csv, inputs=ins, overwrite=overwrite) as t:
                 t.write_text(tracks_to_csv(tracks))
         if maps:
             with atomic_output(maps, inputs=ins, overwrite=overwrite) as t, zipfile.ZipFile(t, "w") as z:
-                for name, store in (("maps", mm), ("confidence", cm)):
-                    with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-                        store.write_npy(f, info.frames)
-                for name, arr in (("stride", np.array(stride)), ("marker_size", np.array([wm, hm]))):
-                    with z.open(f"{name}.npy", "w") as f:
-                        np.lib.format.write_array(f, arr)
-    return RunSummary(len(tracks), sum(t.visible for t in tracks))
+                for k, (mm, cm) in enumerate(stores):
+                    for name, store in ((f"maps_{k}", mm), (f"confidence_{k}", cm)):
+                        with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                            store.write_npy(f, info.frames)
+                    with z.open(f"marker_size_{k}.npy", "w") as f:
+                        np.lib.format.write_array(f, np.array(sizes[k]))
+                with z.open("stride.npy", "w") as f:
+                    np.lib.format.write_array(f, np.array(stride))
+    return RunSummary(len(tracks[0]), [sum(t.visible for t in tr) for tr in tracks])
+
+
+def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher, output: str | os.PathLike,
+                     meta: dict, names: Sequence[str] | None = None, csv: str | os.PathLike | None = None,
+                     maps: str | os.PathLike | None = None, stride: int = 8, overwrite: bool = False,
+                     inputs: tuple = ()) -> RunSummary:
+    """track on one photo: the same files as ``save_track``, with one frame."""
+    from nm_core.geometry import homography_map
+    from nm_core.outputs import atomic_output
+
+    from .track import tracks_to_csv, tracks_to_json
+
+    names = list(names or [f"marker {k}" for k in range(len(markers))])
+    states = [MarkerTracker(matcher, m, 1.0).update(image) for m in markers]
+    tracks = [[_record(s, 1.0, m.shape[:2])] for s, m in zip(states, markers)]
+    sizes = [[m.shape[1], m.shape[0]] for m in markers]
+    with atomic_output(output, inputs=inputs, overwrite=overwrite) as t:
+        t.write_text(tracks_to_json(meta, names, sizes, tracks))
+    if csv:
+        with atomic_output(csv, inputs=inputs, overwrite=overwrite) as t:
+            t.write_text(tracks_to_csv(tracks))
+    if maps:
+        arrays = {"stride": np.array(stride)}
+        for k, (s, m) in enumerate(zip(states, markers)):
+            hm, wm = m.shape[:2]
+            gh, gw = -(-hm // stride), -(-wm // stride)
+            if s.visible:
+                full = s.map if s.map is not None else homography_map(s.homography, hm, wm)
+                conf = s.confidence if s.confidence is not None else np.ones((hm, wm))
+                arrays[f"maps_{k}"] = full[None, ::stride, ::stride].astype(np.float32)
+                arrays[f"confidence_{k}"] = conf[None, ::stride, ::stride].astype(np.float16)
+            else:
+                arrays[f"maps_{k}"] = np.full((1, gh, gw, 2), np.nan, np.float32)
+                arrays[f"confidence_{k}"] = np.zeros((1, gh, gw), np.float16)
+            arrays[f"marker_size_{k}"] = np.array(sizes[k])
+        with atomic_output(maps, inputs=inputs, overwrite=overwrite) as t, open(t, "wb") as f:
+            np.savez(f, **arrays)
+    return RunSummary(1, [int(s.visible) for s in states])
 
 
 def _debug_writer(debug, info, inputs, overwrite, crf):
@@ -154,37 +204,58 @@ def _debug_writer(debug, info, inputs, overwrite, crf):
     return atomic_video(debug, info, inputs=inputs, overwrite=overwrite, crf=crf)
 
 
-def insert_ad(video: str | os.PathLike, marker: np.ndarray, ad: np.ndarray, output: str | os.PathLike,
-              matcher, fit: str = "stretch", planar: bool = False, relight: bool = True, crf: int = 18,
-              overwrite: bool = False,
+def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray],
+              output: str | os.PathLike, matcher, fit: str = "stretch", planar: bool = False,
+              relight: bool = True, occlusion: bool = True, crf: int = 18, overwrite: bool = False,
               config: TrackerConfig = TrackerConfig(), progress: bool = True,
               inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
-    """Replace the marker by the ad in every frame where it is visible; other frames pass
-    through untouched. The output keeps the size, rate, frame count and audio of the input.
-    debug: also write the debug view (see composite.debug_frame) to this video."""
+    """Replace each marker by its ad in every frame where it is visible (markers and ads in
+    pairs, each marker with its own tracker); other frames pass through untouched. The
+    output keeps the size, rate, frame count and audio of the input.
+    relight: the ad takes the marker's light; occlusion: what covers the marker stays in
+    front. debug: also write the debug view (see composite.debug_frame) to this video."""
+    if len(markers) != len(ads) or not markers:
+        raise ValueError(f"give one ad per marker ({len(markers)} markers, {len(ads)} ads)")
     info = probe(video)
-    layer = fit_ad(ad, *marker.shape[:2], fit)
-    tracker = MarkerTracker(matcher, marker, info.fps, config)
-    seen = n = 0
+    layers = [fit_ad(ad, *m.shape[:2], fit) for m, ad in zip(markers, ads)]
+    trackers = [MarkerTracker(matcher, m, info.fps, config) for m in markers]
+    occs = [OcclusionMatte(m.shape[:2]) if occlusion else None for m in markers]
+    seen, n = [0] * len(markers), 0
     ins = (video, *inputs)
     with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as w, \
             _debug_writer(debug, info, ins, overwrite, crf) as dbg:
         frames = tqdm(read_frames(video), total=info.frames, desc="insert-ad", unit="frame", disable=not progress)
-        for frame, s in smoothed(((f, tracker.update(f)) for f in frames), marker.shape[:2], config):
-            seen += s.visible
+        for frame, states in track_many(((f, f) for f in frames), trackers, config):
             n += 1
-            w.write(composite(frame, layer, s, planar, marker=marker if relight else None))
+            out, view = frame, frame
+            for k, s in enumerate(states):
+                seen[k] += s.visible
+                out = composite(out, layers[k], s, planar, marker=markers[k], relight=relight,
+                                occlusion=occs[k])
+                if dbg is not None:
+                    view = debug_frame(view, s, markers[k].shape[:2], planar, occs[k], row=k)
+            w.write(out)
             if dbg is not None:
-                dbg.write(debug_frame(frame, s, marker.shape[:2], planar))
+                dbg.write(view)
     return RunSummary(n, seen)
 
 
-def insert_ad_image(image: np.ndarray, marker: np.ndarray, ad: np.ndarray, matcher, fit: str = "stretch",
-                    planar: bool = False, relight: bool = True) -> tuple[np.ndarray, TrackState]:
-    """insert-ad on one photo: ``(the photo with the ad, the marker's state in it)``."""
-    s = MarkerTracker(matcher, marker, 1.0).update(image)
-    layer = fit_ad(ad, *marker.shape[:2], fit)
-    return composite(image, layer, s, planar, marker=marker if relight else None), s
+def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray], matcher,
+                    fit: str = "stretch", planar: bool = False, relight: bool = True,
+                    occlusion: bool = True) -> tuple[np.ndarray, list[TrackState], np.ndarray]:
+    """insert-ad on one photo: ``(the photo with the ads, each marker's state in it, the
+    debug view)``."""
+    if len(markers) != len(ads) or not markers:
+        raise ValueError(f"give one ad per marker ({len(markers)} markers, {len(ads)} ads)")
+    out, view, states = image, image, []
+    for marker, ad in zip(markers, ads):
+        s = MarkerTracker(matcher, marker, 1.0).update(image)
+        occ = OcclusionMatte(marker.shape[:2]) if occlusion else None
+        out = composite(out, fit_ad(ad, *marker.shape[:2], fit), s, planar, marker=marker,
+                        relight=relight, occlusion=occ)
+        view = debug_frame(view, s, marker.shape[:2], planar, occ, row=len(states))
+        states.append(s)
+    return out, states, view
 
 
 def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | None = None,
@@ -223,20 +294,29 @@ def default_region(alpha: np.ndarray, margin: float = 0.6, min_side: int = 96) -
     return x, y, int(w), int(h)
 
 
-def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathLike, matcher,
-              keyframe: int = 0, edit_alpha: np.ndarray | None = None,
-              region: tuple[int, int, int, int] | None = None, planar: bool = False, crf: int = 18,
-              overwrite: bool = False, config: TrackerConfig = TrackerConfig(), progress: bool = True,
+def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.ndarray | None]],
+              output: str | os.PathLike, matcher, keyframe: int = 0,
+              regions: Sequence[tuple[int, int, int, int] | None] | None = None, planar: bool = False,
+              relight: bool = True, occlusion: bool = True, crf: int = 18, overwrite: bool = False,
+              config: TrackerConfig = TrackerConfig(), progress: bool = True,
               inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
-    """Carry an edit drawn on frame ``keyframe`` to every other frame, following the surface.
+    """Carry edits drawn on frame ``keyframe`` to every other frame, following the surface.
 
-    Tracking runs forward from the keyframe and backward from it. The backward pass reads
-    its frames from a temporary file on disk (a memory map), never from memory, then the
-    output is encoded in order in a second decoding pass.
+    edits: ``(rgb, alpha)`` pairs, each the edited keyframe (alpha None: what changed is the
+    edit) or an RGBA layer of the frame's size; each is tracked on its own surface, the
+    ``regions`` (``x, y, w, h``; None: around the edit). The edit darkens and takes colour
+    casts as the surface under it does (``relight``), and stays behind what covers the
+    surface (``occlusion``), both measured against the keyframe. Tracking runs forward from
+    the keyframe and backward from it. The backward pass reads its frames from a temporary
+    file on disk, never from memory, then the output is encoded in order in a second
+    decoding pass.
     """
     info = probe(video)
     if not 0 <= keyframe < info.frames:
         raise VideoError(f"{video}: keyframe {keyframe} is outside its {info.frames} frames")
+    regions = list(regions or [None] * len(edits))
+    if len(regions) != len(edits) or not edits:
+        raise ValueError(f"give one region per edit, or none ({len(edits)} edits, {len(regions)} regions)")
     H, W = info.height, info.width
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
         before = None
@@ -251,31 +331,41 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
                 break
         if key is None:
             raise VideoError(f"{video}: could not decode frame {keyframe}")
-        rgb, alpha = edit_layer(edit, key, edit_alpha)
-        x, y, w, h = region or default_region(alpha)
-        if w < 8 or h < 8 or x < 0 or y < 0 or x + w > W or y + h > H:
-            raise ValueError(f"region {x},{y},{w},{h} is not inside the {W}x{H} frame")
-        marker = np.ascontiguousarray(key[y:y + h, x:x + w])
-        layer = Layer(np.ascontiguousarray(rgb[y:y + h, x:x + w]), np.ascontiguousarray(alpha[y:y + h, x:x + w]))
+        markers, layers, places = [], [], []
+        for (edit, edit_alpha), region in zip(edits, regions):
+            rgb, alpha = edit_layer(edit, key, edit_alpha)
+            x, y, w, h = region or default_region(alpha)
+            if w < 8 or h < 8 or x < 0 or y < 0 or x + w > W or y + h > H:
+                raise ValueError(f"region {x},{y},{w},{h} is not inside the {W}x{H} frame")
+            markers.append(np.ascontiguousarray(key[y:y + h, x:x + w]))
+            layers.append(Layer(np.ascontiguousarray(rgb[y:y + h, x:x + w]),
+                                np.ascontiguousarray(alpha[y:y + h, x:x + w])))
+            places.append(np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]))
+        K = len(markers)
         bar = tqdm(total=info.frames + keyframe, desc="propagate", unit="frame", disable=not progress)
         # Backward: keyframe-1 .. 0, states kept on disk by their homography and map.
-        back_states: dict[int, TrackState] = {}
+        back_states: dict[int, list[TrackState]] = {}
         if keyframe > 0:
-            maps = stack.enter_context(DiskArray(Path(tmp) / "maps.raw", (h, w, 2), np.float32))
-            dense = np.zeros(keyframe, bool)
-            tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
-            tracker.update(key)
-            raw = ((i, tracker.update(before[i])) for i in range(keyframe - 1, -1, -1))
-            for i, s in smoothed(raw, (h, w), config):
-                dense[i] = s.map is not None
-                if dense[i]:
-                    maps[i] = s.map
-                back_states[i] = TrackState(i, None, None, s.homography, s.visible, s.alpha,
-                                            s.mean_confidence, s.reacquired)
+            maps = [stack.enter_context(DiskArray(Path(tmp) / f"maps{k}.raw", (*m.shape[:2], 2), np.float32))
+                    for k, m in enumerate(markers)]
+            dense = np.zeros((keyframe, K), bool)
+            trackers = [MarkerTracker(matcher, m, info.fps, config, shown=True) for m in markers]
+            for t in trackers:
+                t.update(key)
+            items = ((i, before[i]) for i in range(keyframe - 1, -1, -1))
+            for i, states in track_many(items, trackers, config):
+                back_states[i] = []
+                for k, s in enumerate(states):
+                    dense[i, k] = s.map is not None
+                    if dense[i, k]:
+                        maps[k][i] = s.map
+                    back_states[i].append(TrackState(i, None, None, s.homography, s.visible, s.alpha,
+                                                     s.mean_confidence, s.reacquired))
                 bar.update(1)
         # Forward, encoding every frame in order.
-        tracker = MarkerTracker(matcher, marker, info.fps, config, shown=True)
-        seen = n = 0
+        trackers = [MarkerTracker(matcher, m, info.fps, config, shown=True) for m in markers]
+        occs = [OcclusionMatte(m.shape[:2]) if occlusion else None for m in markers]
+        seen, n = [0] * K, 0
         ins = (video, *inputs)
         with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as wr, \
                 _debug_writer(debug, info, ins, overwrite, crf) as dbg:
@@ -285,26 +375,31 @@ def propagate(video: str | os.PathLike, edit: np.ndarray, output: str | os.PathL
                 if keyframe == 0:
                     return
                 for i, frame in frames:
-                    b = back_states[i]
-                    yield (i, frame), TrackState(i, maps[i].copy() if dense[i] else None, None,
-                                                 b.homography, b.visible, b.alpha, b.mean_confidence,
-                                                 b.reacquired)
+                    yield (i, frame), [TrackState(i, maps[k][i].copy() if dense[i, k] else None, None,
+                                                  b.homography, b.visible, b.alpha, b.mean_confidence,
+                                                  b.reacquired) for k, b in enumerate(back_states.pop(i))]
                     if i == keyframe - 1:
                         return
 
-            def forward():
-                for i, frame in frames:
-                    yield (i, frame), tracker.update(frame)
-
-            for (i, frame), s in itertools.chain(back(), smoothed(forward(), (h, w), config)):
-                if i == keyframe:  # the keyframe itself gets the edit exactly as drawn
-                    s = TrackState(i, None, None, np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]),
-                                   True, 1.0, 1.0, False)
-                seen += s.visible
-                n += 1
-                wr.write(composite(frame, layer, s, planar or i == keyframe))
+            forward = track_many(((f, f) for f in (fr for _, fr in frames)), trackers, config)
+            forward = (((keyframe + j, frame), states) for j, (frame, states) in enumerate(forward))
+            for (i, frame), states in itertools.chain(back(), forward):
+                key_pass = i == keyframe   # the keyframe itself gets the edits exactly as drawn
+                out, view = frame, frame
+                for k, s in enumerate(states):
+                    if key_pass:
+                        s = TrackState(i, None, None, places[k], True, 1.0, 1.0, False)
+                    seen[k] += s.visible
+                    out = composite(out, layers[k], s, planar or key_pass, marker=markers[k],
+                                    relight=relight and not key_pass,
+                                    occlusion=None if key_pass else occs[k])
+                    if dbg is not None:
+                        view = debug_frame(view, s, markers[k].shape[:2], planar or key_pass,
+                                           None if key_pass else occs[k], row=k)
+                wr.write(out)
                 if dbg is not None:
-                    dbg.write(debug_frame(frame, s, (h, w), planar or i == keyframe))
+                    dbg.write(view)
+                n += 1
                 bar.update(1)
         bar.close()
     return RunSummary(n, seen)

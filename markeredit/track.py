@@ -31,17 +31,25 @@ def marker_corners(H: np.ndarray, hm: int, wm: int) -> np.ndarray:
     return apply_homography(H, c)
 
 
-def tracks_to_json(meta: dict, tracks: list[FrameTrack]) -> str:
-    return json.dumps({**meta, "frames": [asdict(t) for t in tracks]}, indent=1)
+def tracks_to_json(meta: dict, names: list[str], sizes: list[list[int]],
+                   tracks: list[list[FrameTrack]]) -> str:
+    """The track file: ``meta`` and one track per marker, ``{"marker", "marker_size" (w, h),
+    "frames": [FrameTrack, ...]}``."""
+    out = [{"marker": n, "marker_size": sz, "frames": [asdict(t) for t in tr]}
+           for n, sz, tr in zip(names, sizes, tracks)]
+    return json.dumps({**meta, "tracks": out}, indent=1)
 
 
-def tracks_to_csv(tracks: list[FrameTrack]) -> str:
-    """Corner pins, one row per frame: frame, time, visible, then x, y of the corners
-    top-left, top-right, bottom-right, bottom-left (empty where not visible)."""
+def tracks_to_csv(tracks: list[list[FrameTrack]]) -> str:
+    """Corner pins, one row per marker and frame: marker (its index), frame, time, visible,
+    then x, y of the corners top-left, top-right, bottom-right, bottom-left (empty where
+    not visible)."""
     out = io.StringIO()
     w = csv.writer(out)
-    w.writerow(["frame", "time", "visible", "x_tl", "y_tl", "x_tr", "y_tr", "x_br", "y_br", "x_bl", "y_bl"])
-    for t in tracks:
-        pts = [f"{v:.3f}" for c in t.corners for v in c] if t.corners else [""] * 8
-        w.writerow([t.index, f"{t.time:.6f}", int(t.visible), *pts])
+    w.writerow(["marker", "frame", "time", "visible", "x_tl", "y_tl", "x_tr", "y_tr", "x_br", "y_br",
+                "x_bl", "y_bl"])
+    for k, tr in enumerate(tracks):
+        for t in tr:
+            pts = [f"{v:.3f}" for c in t.corners for v in c] if t.corners else [""] * 8
+            w.writerow([k, t.index, f"{t.time:.6f}", int(t.visible), *pts])
     return out.getvalue()

@@ -136,6 +136,22 @@ def smoothed(pairs, marker_hw: tuple[int, int], config: "TrackerConfig"):
     yield from sm.flush()
 
 
+def track_many(items, trackers: list["MarkerTracker"], config: "TrackerConfig"):
+    """Several markers through one stream: ``items`` yields ``(payload, frame)``; yields
+    ``(payload, [smoothed state of each tracker])`` in order. All smoothers share the same
+    fixed lag, so their outputs stay aligned frame by frame."""
+    r = config.smooth_radius if config.smooth else 0
+    sms = [Smoother(t.marker.shape[:2], r, config.smooth_degree) for t in trackers]
+
+    def aligned(outs):
+        for got in zip(*outs):
+            yield got[0][0], [s for _, s in got]
+
+    for payload, frame in items:
+        yield from aligned([sm.push(payload, t.update(frame)) for sm, t in zip(sms, trackers)])
+    yield from aligned([sm.flush() for sm in sms])
+
+
 def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
     """Whether the dense map is the homography's own (classical matchers), on a coarse grid."""
     grid = pixel_grid(*c.map.shape[:2])[::8, ::8]

@@ -12,6 +12,8 @@ from typing import Iterator
 
 import numpy as np
 
+from nm_core.outputs import held_signals
+
 
 class VideoError(ValueError):
     """A video that cannot be read; the message names the file."""
@@ -40,8 +42,9 @@ def _streams(path: str) -> tuple[bool, bool]:
     """Whether the file has ``(a video stream, an audio stream)``, from ffmpeg's report."""
     import imageio_ffmpeg
 
-    r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", path],
-                       capture_output=True, text=True, errors="replace")
+    with held_signals():
+        r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", path],
+                           capture_output=True, text=True, errors="replace")
     has = lambda kind: re.search(rf"Stream #\S+.*: {kind}:", r.stderr) is not None
     return has("Video"), has("Audio")
 
@@ -60,13 +63,15 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         raise VideoError(f"{p}: not a readable video (no video stream)")
     gen = imageio_ffmpeg.read_frames(str(p))
     try:
-        meta = next(gen)
+        with held_signals():
+            meta = next(gen)
     except (RuntimeError, OSError, StopIteration):
         raise VideoError(f"{p}: not a readable video") from None
     finally:
         gen.close()
     try:
-        n, _ = imageio_ffmpeg.count_frames_and_secs(str(p))
+        with held_signals():
+            n, _ = imageio_ffmpeg.count_frames_and_secs(str(p))
     except (RuntimeError, OSError):
         raise VideoError(f"{p}: not a readable video") from None
     if n == 0:
@@ -82,11 +87,12 @@ def read_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
 
     gen = imageio_ffmpeg.read_frames(str(path))
     try:
-        meta = next(gen)
-    except (RuntimeError, OSError, StopIteration):
-        raise VideoError(f"{path}: not a readable video") from None
-    w, h = meta["size"]
-    try:
+        try:
+            with held_signals():
+                meta = next(gen)
+        except (RuntimeError, OSError, StopIteration):
+            raise VideoError(f"{path}: not a readable video") from None
+        w, h = meta["size"]
         for buf in gen:
             yield np.frombuffer(buf, np.uint8).reshape(h, w, 3)
     except RuntimeError as e:
@@ -109,7 +115,12 @@ class VideoWriter:
             str(path), (width, height), fps=rate, codec=codec, pix_fmt_out=pix, quality=None,
             macro_block_size=1, ffmpeg_log_level="error", output_params=["-crf", str(crf)],
             audio_path=audio_from, audio_codec="copy" if audio_from else None)
-        self._gen.send(None)
+        try:
+            with held_signals():   # an interrupt lands after the encoder is ours to stop
+                self._gen.send(None)
+        except BaseException:
+            self._gen.close()
+            raise
         self.size = (height, width)
         self.frames = 0
 

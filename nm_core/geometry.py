@@ -182,3 +182,23 @@ def warp_marker(marker: np.ndarray, m: np.ndarray, shape: tuple[int, int],
     warped = sample(marker, inv)
     warped[~covered] = 0
     return warped, covered
+
+
+def rectify(image: np.ndarray, M: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Sample ``image`` ``(H, W[, C])`` on an ``size = (h, w)`` grid through ``M``.
+
+    M: ``(3, 3)`` homography from the grid's pixels to the image's (for MarkerNet: the
+    working marker grid to the image, so that the result looks like the marker up to what
+    ``M`` got wrong). Where the grid samples the image more coarsely than its pixels, the
+    image is blurred first so that the result does not alias. Outside the image reads 0.
+    Returns ``(h, w[, C])`` in ``image``'s dtype.
+    """
+    h, w = size
+    c = np.float64([[w / 2, h / 2], [w / 2 + 1, h / 2], [w / 2, h / 2 + 1]])
+    f = apply_homography(M, c)
+    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
+    shrink = np.sqrt(abs(ax * by - ay * bx))       # image pixels per grid pixel, at the centre
+    if np.isfinite(shrink) and shrink > 1.0:
+        image = cv2.GaussianBlur(image, (0, 0), 0.5 * np.sqrt(shrink ** 2 - 1))
+    return cv2.warpPerspective(image, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -1,4 +1,13 @@
-"""The learned matcher: MarkerNet behind the Matcher API."""
+"""The learned matcher: MarkerNet behind the Matcher API.
+
+MarkerNet refines a start. The image is rectified by the start homography onto the
+marker's working grid, so that what is left for the network is a small, local residual
+(bending, a start a few pixels off) between two images at the same scale; the network's
+residual is then composed with the start at full resolution. The start is the caller's
+map (video tracking), a classical homography (``neural``), or the network's own global
+match, fitted by RANSAC (``neural-only``). Each further pass rectifies along the dense
+map of the previous one.
+"""
 from __future__ import annotations
 
 import os
@@ -8,9 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .correspondence import Correspondence
-from .geometry import fit_homography, homography_map, inside, resize_map, scale_matrix
+from .geometry import (apply_homography, fit_homography, inside, pixel_grid,
+                       rectify, resize_map, sample, sample_replicate, scale_matrix)
 
 DEFAULT_WEIGHTS = "markernet_small.pt"
 
@@ -20,35 +31,65 @@ def default_weights() -> Path:
     return Path(str(resources.files("nm_core") / "weights" / DEFAULT_WEIGHTS))
 
 
-def to_tensor(img: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
-    """uint8 RGB ``(H, W, 3)`` -> ``(1, 3, h, w)`` float in [0, 1] at ``size = (h, w)``."""
+def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize ``(H, W, C)`` to ``size = (h, w)``, area-averaged when it shrinks."""
     h, w = size
     interp = cv2.INTER_AREA if img.shape[0] > h else cv2.INTER_LINEAR
-    r = cv2.resize(img, (w, h), interpolation=interp)
-    return torch.from_numpy(r).to(device).permute(2, 0, 1)[None].float() / 255.0
+    return cv2.resize(img, (w, h), interpolation=interp)
+
+
+def to_tensor(img: np.ndarray, device) -> torch.Tensor:
+    """uint8 RGB ``(h, w, 3)`` -> ``(1, 3, h, w)`` float in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(img)).to(device).permute(2, 0, 1)[None].float() / 255.0
+
+
+def refinement_inputs(marker: np.ndarray, image: np.ndarray, H0: np.ndarray,
+                      size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What MarkerNet refines: the marker and the image rectified by the start ``H0``
+    (marker pixels -> image pixels), both on the working grid ``size = (h, w)``.
+
+    Returns ``(marker (h, w, 3), rectified image (h, w, 3), M (3, 3))`` where ``M`` maps
+    working-grid pixels to image pixels. Shared by training and ``NeuralMatcher``.
+    """
+    h, w = size
+    hm, wm = marker.shape[:2]
+    M = H0 @ np.linalg.inv(scale_matrix(w / wm, h / hm))
+    return resize_image(marker, size), rectify(image, M, size), M
+
+
+def rectify_along(image: np.ndarray, m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Like ``rectify`` but along a dense map ``(hm, wm, 2)``: the image sampled where the
+    map puts each working-grid pixel. Returns ``(h, w, 3)``."""
+    h, w = size
+    mw = resize_map(m, h, w)
+    J = np.stack([np.gradient(mw[..., 0], axis=1), np.gradient(mw[..., 1], axis=0)])
+    shrink = float(np.nanmedian(np.sqrt(np.abs(J[0] * J[1]))))
+    if np.isfinite(shrink) and shrink > 1.0:
+        image = cv2.GaussianBlur(image, (0, 0), 0.5 * np.sqrt(shrink ** 2 - 1))
+    return sample(image, mw)
 
 
 class NeuralMatcher:
-    """MarkerNet, optionally warm-started from a classical homography.
+    """MarkerNet, started from a classical homography or from its own global match.
 
     weights: a checkpoint path (default: the shipped weights). start: ``"sift-h"`` to
     begin from SIFT+H where it finds the marker, or None for the network alone.
+    passes: refinement passes (each rectifies along the previous answer).
     """
 
     def __init__(self, weights: str | os.PathLike | None = None, start: str | None = "sift-h",
                  device: str | torch.device = "cpu", iters: int | None = None,
-                 name: str = "neural"):
-        from .model.checkpoint import load_model
-
-        from .model.checkpoint import CheckpointError
+                 name: str = "neural", passes: int = 2):
+        from .model.checkpoint import CheckpointError, load_model
 
         self.device = torch.device(device)
         if weights is None and not default_weights().is_file():
             raise CheckpointError("this install ships no MarkerNet weights yet: train a model with "
                                   "`nm_core train` and pass its best.pt as weights")
         self.model, _ = load_model(weights or default_weights(), map_location=self.device)
-        self.model.to(self.device)
+        self.model.to(self.device).eval()
         self.iters = iters or self.model.cfg.iters
+        self.passes = passes
         self.name = name
         self.start = None
         if start is not None:
@@ -57,35 +98,64 @@ class NeuralMatcher:
             self.start = load_matcher(start)
 
     @torch.no_grad()
+    def global_homography(self, marker: np.ndarray, image: np.ndarray) -> np.ndarray | None:
+        """The network's own start: its global match of every 1/8 marker cell, fitted by
+        RANSAC. Returns a marker->image homography ``(3, 3)`` or None."""
+        h, w = self.model.cfg.work_size
+        out = self.model(to_tensor(resize_image(marker, (h, w)), self.device),
+                         to_tensor(resize_image(image, (h, w)), self.device), iters=0)
+        cells = F.avg_pool2d(out.maps[0], 8)[0].permute(1, 2, 0).reshape(-1, 2).cpu().numpy()
+        conf = torch.sigmoid(F.avg_pool2d(out.visibility[0], 8))[0, 0].reshape(-1).cpu().numpy()
+        src = pixel_grid(h // 8, w // 8).reshape(-1, 2) * 8 + 3.5
+        ok = conf >= 0.5 * conf.max()
+        if ok.sum() < 8:
+            return None
+        Hw, inl = cv2.findHomography(src[ok], cells[ok].astype(np.float64), cv2.USAC_MAGSAC, 6.0,
+                                     maxIters=5000, confidence=0.999)
+        if Hw is None or inl is None or inl.sum() < 8 or not np.isfinite(Hw).all():
+            return None
+        H, W = image.shape[:2]
+        hm, wm = marker.shape[:2]
+        Hf = np.linalg.inv(scale_matrix(w / W, h / H)) @ Hw @ scale_matrix(w / wm, h / hm)
+        return Hf / Hf[2, 2]
+
+    @torch.no_grad()
+    def refine(self, marker: np.ndarray, image: np.ndarray, H0: np.ndarray,
+               prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One pass from the start ``H0`` (or along the dense map ``prev``, ``(hm, wm, 2)``).
+        Returns ``(map (hm, wm, 2), visibility (hm, wm))``."""
+        size = self.model.cfg.work_size
+        h, w = size
+        hm, wm = marker.shape[:2]
+        mk, rect, _ = refinement_inputs(marker, image, H0, size)
+        if prev is not None:
+            rect = rectify_along(image, prev, size)
+        ident = torch.from_numpy(pixel_grid(h, w, np.float32)).permute(2, 0, 1)[None].to(self.device)
+        out = self.model(to_tensor(mk, self.device), to_tensor(rect, self.device), ident, self.iters)
+        delta = (out.maps[-1] - ident)[0].permute(1, 2, 0).cpu().numpy()
+        vis = torch.sigmoid(out.visibility[-1][0, 0]).cpu().numpy()
+        # The residual, upsampled to marker pixels, displaces where the start is read.
+        d = resize_map(delta, hm, wm) * np.float32([wm / w, hm / h])
+        p = pixel_grid(hm, wm, np.float32) + d
+        m = sample_replicate(prev, p) if prev is not None else apply_homography(H0, p)
+        conf = cv2.resize(vis, (wm, hm), interpolation=cv2.INTER_LINEAR)
+        return m.astype(np.float32), conf
+
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         """As every matcher; ``init`` is an optional ``(Hm, Wm, 2)`` starting map (warm start).
-        Without one, the classical start is tried first when configured."""
+        Without one, the classical start is tried first when configured, then the network's
+        global match."""
         hm, wm = marker.shape[:2]
         H, W = image.shape[:2]
-        h, w = self.model.cfg.work_size
-        Si = scale_matrix(w / W, h / H)           # image -> working image
-        if init is None and self.start is not None:
-            Hc = self.start.match(marker, image).homography
-            if Hc is not None:
-                init = homography_map(Hc, hm, wm)
-        init_t = None
-        if init is not None:
-            init_w = resize_map(init, h, w)
-            init_w = init_w * np.float32([w / W, h / H]) + np.float32([0.5 * w / W - 0.5, 0.5 * h / H - 0.5])
-            init_t = torch.from_numpy(np.ascontiguousarray(init_w)).to(self.device).permute(2, 0, 1)[None]
-        out = self.model(to_tensor(marker, (h, w), self.device), to_tensor(image, (h, w), self.device),
-                         init_t, self.iters)
-        pred = out.maps[-1][0].permute(1, 2, 0).cpu().numpy()
-        vis = torch.sigmoid(out.visibility[-1][0, 0]).cpu().numpy()
-        inv = np.linalg.inv(Si)
-        if init is not None:
-            # Upsample only the network's change, so an exact start stays exact at full size.
-            init_wt = init_t[0].permute(1, 2, 0).cpu().numpy()
-            delta = (pred - init_wt) * np.float32([W / w, H / h])
-            m = init.astype(np.float32) + resize_map(delta, hm, wm)
-        else:
-            full = pred * np.float32([inv[0, 0], inv[1, 1]]) + np.float32([inv[0, 2], inv[1, 2]])
-            m = resize_map(full, hm, wm)
-        conf = cv2.resize(vis, (wm, hm), interpolation=cv2.INTER_LINEAR)
+        H0 = fit_homography(init) if init is not None else None
+        if H0 is None and self.start is not None:
+            H0 = self.start.match(marker, image).homography
+        if H0 is None:
+            H0 = self.global_homography(marker, image)
+        if H0 is None:
+            return Correspondence.failed(hm, wm)
+        m = None
+        for _ in range(self.passes):
+            m, conf = self.refine(marker, image, H0, m)
         conf = (conf * inside(m, H, W)).astype(np.float32)
-        return Correspondence(m.astype(np.float32), conf, fit_homography(m, conf))
+        return Correspondence(m, conf, fit_homography(m, conf))

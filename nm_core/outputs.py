@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import shutil
 import tempfile
 from pathlib import Path
@@ -37,6 +38,24 @@ def current_umask() -> int:
     return mask
 
 
+HELD = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
+@contextlib.contextmanager
+def held_signals() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM over a block; one that arrives meanwhile lands at its end.
+
+    For spawning helper processes: Python drops an exception raised while it forks (the
+    interrupt would be lost), and one raised between spawning a helper and registering its
+    cleanup would orphan the helper.
+    """
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds.
@@ -44,10 +63,18 @@ def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: boo
     The temporary name keeps the suffix so that writers that pick a format by suffix work.
     """
     p = check_output(path, inputs=inputs, overwrite=overwrite)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".part{p.suffix}", dir=p.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would outlive the rename
+    # Ctrl-C or SIGTERM between creating the file and entering the cleanup would leave it
+    # behind: hold them until the cleanup is armed, then let a pending one land inside it.
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".part{p.suffix}", dir=p.parent)
+    except BaseException:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        raise
+    try:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would outlive the rename
         yield Path(tmp)
         os.replace(tmp, p)
     except BaseException:

@@ -25,6 +25,8 @@ from tqdm import tqdm
 from .losses import match_loss, sed_loss, sequence_l1_loss, visibility_loss
 from .model import MODEL_PRESETS, MarkerNet, ModelConfig
 from .model.checkpoint import config_to_dict, load_model, save_model
+from .model.network import identity_map, warp_points
+from .neural import refinement_inputs, resize_image
 from .synth import ImagePool, make_pair
 from .synth.flyingmarkers import config_for
 from .synth.warps import WarpConfig
@@ -42,8 +44,9 @@ class TrainConfig:
     gamma: float = 0.8               # L_syn stage weighting
     w_vis: float = 0.5               # visibility loss weight
     w_match: float = 1.0             # cross-entropy on the global match (not in the paper)
-    p_init: float = 0.9              # share of steps that start from a perturbed homography
-    init_jitter: tuple[float, float, float] = (0.5, 4.0, 10.0)   # corner noise sigma: U(a, b), or U(b, c) for 30%
+    init_jitter: tuple[float, float, float] = (0.5, 5.0, 20.0)   # start's corner noise sigma, image px: U(a, b), or U(b, c) for 30%
+    image_size: tuple[int, int] = (480, 640)    # FlyingMarkers images, rectified onto the working grid
+    marker_size: tuple[int, int] = (240, 320)
     warp_kinds: tuple[str, ...] = ("affine", "homography", "tps", "tps")   # bends twice as often
     p_sed: float = 0.2               # share of steps on posed pairs with L_SED (paper's L_all)
     w_sed: float = 0.1               # L_SED weight (it is in pixels, like L_syn, but noisier)
@@ -63,28 +66,27 @@ TINY_MODEL = ModelConfig(work_size=(64, 64), encoder_dims=(8, 12, 16), feature_d
                          hidden_dim=16, context_dim=16, corr_levels=2, corr_radius=2, iters=2)
 
 TRAIN_PRESETS = {
-    # The shipped default: a few thousand steps on a 2-core CPU. The budget buys refinement
-    # of a classical start, not large displacements from scratch (see README), so nine steps
-    # in ten start from a perturbed homography.
+    # The shipped default: a few thousand steps on a 2-core CPU, which buys the refinement
+    # of a rectified start and a coarse global match (see README).
     "cpu-small": TrainConfig(steps=2000, lr=2.5e-4),
     # The paper's hyper-parameters, for GPU users.
     "paper": TrainConfig(model=MODEL_PRESETS["paper"], steps=100_000, batch=12, lr=1e-4,
-                         weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8),
+                         weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8,
+                         marker_size=(480, 640)),
     # For tests: seconds per step.
     "tiny": TrainConfig(model=TINY_MODEL, steps=6, batch=2, val_every=3, val_pairs=4, p_sed=0.3,
-                        ckpt_every=2, workers=0, threads=1),
+                        ckpt_every=2, workers=0, threads=1, image_size=(96, 128), marker_size=(48, 64)),
 }
 
 
 # ---------------------------------------------------------------------------- data
-def perturbed_homography_map(gt: np.ndarray, valid: np.ndarray, rng: np.random.Generator,
-                             size: tuple[int, int], jitter: tuple[float, float, float] = (0.5, 4.0, 10.0)
-                             ) -> np.ndarray:
-    """A classical-looking start: the best-fit homography of the truth with its corners
-    jittered by a few pixels (now and then by many). Returns ``(h, w, 2)`` float32."""
-    from .geometry import apply_homography, homography_map, pixel_grid
+def perturbed_homography(gt: np.ndarray, valid: np.ndarray, rng: np.random.Generator,
+                         jitter: tuple[float, float, float] = (0.5, 5.0, 20.0)) -> np.ndarray:
+    """A classical-looking start: the best-fit homography of the truth ``(hm, wm, 2)``
+    with its corners jittered by a few image pixels (now and then by many)."""
+    from .geometry import apply_homography, pixel_grid
 
-    h, w = size
+    h, w = gt.shape[:2]
     g = pixel_grid(h, w)[::4, ::4].reshape(-1, 2)
     t = gt[::4, ::4].reshape(-1, 2)
     ok = valid[::4, ::4].reshape(-1) & np.isfinite(t).all(1)
@@ -92,13 +94,12 @@ def perturbed_homography_map(gt: np.ndarray, valid: np.ndarray, rng: np.random.G
         ok = np.isfinite(t).all(1)
     H, _ = cv2.findHomography(g[ok], t[ok].astype(np.float64), 0)
     if H is None:
-        return gt.copy()
+        H = np.eye(3)
     src = np.float64([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
     a, b, c = jitter
     sigma = rng.uniform(a, b) if rng.random() < 0.7 else rng.uniform(b, c)
     dst = apply_homography(H, src) + rng.normal(0, sigma, (4, 2))
-    Hj = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
-    return homography_map(Hj, h, w)
+    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
 
 
 def sed_step(cfg: TrainConfig, step: int) -> bool:
@@ -116,6 +117,7 @@ class PosedSource:
     def __init__(self, cfg: TrainConfig, pool: ImagePool):
         self.cfg, self.pool = cfg, pool
         self.views, self.pairs = [], []
+        self.sift = None
         if cfg.sfm:
             from .sfm import covisible_pairs, read_colmap, read_megadepth
 
@@ -153,18 +155,26 @@ class PosedSource:
             p = make_posed_pair(self.pool, seed, index, (h, w))
             img1, img2, K1, K2, R, t = p.image1, p.image2, p.K1, p.K2, p.R, p.t
         F = fundamental_matrix(*(torch.from_numpy(np.asarray(x, np.float64))[None] for x in (K1, K2, R, t)))
-        return {"marker": _img(img1), "image": _img(img2), "F": F[0].float()}
+        # Rectified as at inference: by the classical start, or none where it fails.
+        if self.sift is None:
+            from .matchers import load_matcher
+
+            self.sift = load_matcher("sift-h")
+        H0 = self.sift.match(img1, img2).homography
+        mk, rect, M = refinement_inputs(img1, img2, np.eye(3) if H0 is None else H0, (h, w))
+        return {"marker": _img(mk), "rect": _img(rect), "M": torch.from_numpy(M).float(),
+                "F": F[0].float()}
 
 
 class FlyingMarkersStream(Dataset):
-    """Sample ``index`` of the training stream at the model's working size: a FlyingMarkers
-    pair, or a posed pair on the steps that ``sed_step`` picks (a batch never mixes them)."""
+    """Sample ``index`` of the training stream: a FlyingMarkers pair rectified by a perturbed
+    start, or a posed pair on the steps that ``sed_step`` picks (a batch never mixes them)."""
 
     def __init__(self, cfg: TrainConfig, seed: int):
         self.cfg, self.seed = cfg, seed
         self.pool = ImagePool(cfg.images)
         names, probs = zip(*cfg.photometric)
-        self.synth = [replace(config_for(n, cfg.model.work_size),
+        self.synth = [replace(config_for(n, cfg.image_size, cfg.marker_size),
                               warp=WarpConfig(kinds=tuple(cfg.warp_kinds))) for n in names]
         self.probs = np.array(probs) / sum(probs)
         self.posed = PosedSource(cfg, self.pool) if cfg.p_sed > 0 else None
@@ -178,12 +188,28 @@ class FlyingMarkersStream(Dataset):
             return self.posed(rng, self.seed, index)
         scfg = self.synth[int(rng.choice(len(self.synth), p=self.probs))]
         p = make_pair(self.pool, scfg, self.seed, index)
-        init = perturbed_homography_map(p.map, p.valid, rng, p.marker.shape[:2], self.cfg.init_jitter)
-        gt = np.nan_to_num(p.map, nan=0.0)
-        return {"marker": _img(p.marker), "image": _img(p.image),
-                "map": torch.from_numpy(gt).permute(2, 0, 1),
-                "valid": torch.from_numpy(p.valid & np.isfinite(p.map).all(-1)),
-                "init": torch.from_numpy(init).permute(2, 0, 1)}
+        return flying_sample(p, perturbed_homography(p.map, p.valid, rng, self.cfg.init_jitter),
+                             self.cfg.model.work_size)
+
+
+def flying_sample(p, H0: np.ndarray, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+    """Training tensors of a FlyingMarkers pair ``p`` started from ``H0``: the refinement
+    inputs with their target in rectified pixels, and the unrectified pair at the working
+    size with its truth, for the global match."""
+    from .geometry import apply_homography, resize_map
+
+    h, w = size
+    H, W = p.image.shape[:2]
+    mk, rect, M = refinement_inputs(p.marker, p.image, H0, size)
+    truth = resize_map(np.nan_to_num(p.map, nan=-1e4), h, w)            # image px, working grid
+    valid = cv2.resize(p.valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.99
+    target = apply_homography(np.linalg.inv(M), truth).astype(np.float32)
+    valid &= np.isfinite(target).all(-1)
+    gmap = truth * np.float32([w / W, h / H]) + np.float32([0.5 * w / W - 0.5, 0.5 * h / H - 0.5])
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(np.nan_to_num(a))).permute(2, 0, 1)
+    return {"marker": _img(mk), "rect": _img(rect), "M": torch.from_numpy(M).float(),
+            "target": t(target), "valid": torch.from_numpy(valid),
+            "image": _img(resize_image(p.image, size)), "gmap": t(gmap.astype(np.float32))}
 
 
 class IndexRange(torch.utils.data.Sampler):
@@ -200,25 +226,68 @@ class IndexRange(torch.utils.data.Sampler):
 
 
 # ---------------------------------------------------------------------------- validation
+def grid(b: torch.Tensor) -> torch.Tensor:
+    """The identity start ``(B, 2, h, w)`` of a batch's rectified images."""
+    B, _, h, w = b["rect"].shape
+    return identity_map(B, h, w, (h, w), b["rect"].device)
+
+
 @torch.no_grad()
 def validate(model: MarkerNet, batches: list[dict]) -> dict[str, float]:
-    """PCK-1/3 at the working size, from scratch and from a perturbed homography start."""
+    """PCK-1/3 in image pixels of the start and of the refinement; PCK-8 of the global
+    match at the working size (what its RANSAC start needs)."""
     model.eval()
-    res = {}
-    for mode in ("scratch", "init"):
-        hits1 = hits3 = n = 0.0
-        for b in batches:
-            out = model(b["marker"], b["image"], b["init"] if mode == "init" else None)
-            epe = (out.maps[-1] - b["map"]).norm(dim=1)
-            v = b["valid"]
-            hits1 += float((epe[v] < 1).sum())
-            hits3 += float((epe[v] < 3).sum())
-            n += float(v.sum())
-        res[f"pck1_{mode}"] = hits1 / max(n, 1)
-        res[f"pck3_{mode}"] = hits3 / max(n, 1)
+    hits = {k: 0.0 for k in ("pck1_start", "pck3_start", "pck1", "pck3", "pck8_global")}
+    n = 0.0
+    for b in batches:
+        v = b["valid"]
+        truth = warp_points(b["M"], b["target"])
+        out = model(b["marker"], b["rect"], grid(b))
+        for name, m in (("start", grid(b)), ("", out.maps[-1])):
+            epe = (warp_points(b["M"], m) - truth).norm(dim=1)[v]
+            hits[f"pck1{name and '_' + name}"] += float((epe < 1).sum())
+            hits[f"pck3{name and '_' + name}"] += float((epe < 3).sum())
+        g = model(b["marker"], b["image"], iters=0)
+        hits["pck8_global"] += float(((g.maps[0] - b["gmap"]).norm(dim=1)[v] < 8).sum())
+        n += float(v.sum())
     model.train()
-    res["score"] = 0.5 * (res["pck3_scratch"] + res["pck3_init"])
+    res = {k: x / max(n, 1) for k, x in hits.items()}
+    res["score"] = 0.5 * (res["pck1"] + res["pck3"])
     return res
+
+
+class Objective(torch.nn.Module):
+    """The training loss of a batch (L_all), as one module so that DistributedDataParallel
+    sees one forward per step."""
+
+    def __init__(self, model: MarkerNet, cfg: TrainConfig):
+        super().__init__()
+        self.model, self.cfg = model, cfg
+
+    def forward(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.cfg
+        if "F" in b:  # posed pair: weak supervision only, L_SED on the composed map
+            out = self.model(b["marker"], b["rect"], grid(b))
+            maps = [warp_points(b["M"], m) for m in out.maps[1:]]
+            n = len(maps)
+            loss = cfg.w_sed * sum(cfg.gamma ** (n - 1 - i) * sed_loss(m, b["F"], cap=cfg.sed_cap)
+                              for i, m in enumerate(maps))
+            # Without truth, visibility learns the one thing the pair does say: a pixel
+            # whose (epipolar-consistent) match falls outside the other view is not visible.
+            h, w = b["rect"].shape[-2:]
+            m = maps[-1].detach()
+            in_view = (m[:, 0] >= -0.5) & (m[:, 0] <= w - 0.5) & (m[:, 1] >= -0.5) & (m[:, 1] <= h - 0.5)
+            loss = loss + cfg.w_vis * visibility_loss(out.visibility[-1], in_view)
+        else:
+            out = self.model(b["marker"], b["rect"], grid(b))
+            loss = sequence_l1_loss(out.maps[1:], b["target"], b["valid"], cfg.gamma)
+            loss = loss + cfg.w_vis * visibility_loss(out.visibility[-1], b["valid"])
+            # The global match, for starts without a classical homography (neural-only).
+            g = self.model(b["marker"], b["image"], iters=0)
+            loss = loss + cfg.w_match * match_loss(g.match_logits, b["gmap"], b["valid"],
+                                              b["image"].shape[-2:])
+            loss = loss + cfg.w_vis * visibility_loss(g.visibility[0], b["valid"])
+        return loss
 
 
 def plot_curve(log: list[dict], path: Path) -> None:
@@ -234,8 +303,8 @@ def plot_curve(log: list[dict], path: Path) -> None:
             ax[0].plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=0.6, label=label)
     ax[0].set(xlabel="step", ylabel="training loss", yscale="log", title="training loss")
     ax[0].legend(fontsize=8)
-    val = [r for r in log if "pck3_scratch" in r]
-    for k in ("pck3_scratch", "pck3_init", "pck1_init"):
+    val = [r for r in log if "pck3" in r]
+    for k in ("pck1", "pck3", "pck3_start", "pck8_global"):
         ax[1].plot([r["step"] for r in val], [r[k] for r in val], marker="o", ms=3, label=k)
     ax[1].set(xlabel="step", ylabel="validation PCK", ylim=(0, 1), title="validation")
     ax[1].legend(fontsize=8)
@@ -300,9 +369,10 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
         warnings.simplefilter("ignore", UserWarning)  # replaying without optimizer steps
         for _ in range(min(step, cfg.steps - 1)):
             sched.step()
-    net = model
+    net = Objective(model, cfg)
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model)
+        # posed steps leave the global match unused, FlyingMarkers steps use it
+        net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
 
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
     per_rank = cfg.batch // world
@@ -321,26 +391,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
     t0, model_steps = time.time(), 0
     for batch in data:
         b = {k: v.to(device) for k, v in batch.items()}
-        if "F" in b:  # posed pair: weak supervision only, from the network alone
-            use_init = False
-            out = net(b["marker"], b["image"])
-            n = len(out.maps)
-            loss = cfg.w_sed * sum(cfg.gamma ** (n - 1 - i) * sed_loss(m, b["F"], cap=cfg.sed_cap)
-                                   for i, m in enumerate(out.maps))
-            # Without truth, visibility learns the one thing the pair does say: a pixel
-            # whose (epipolar-consistent) match falls outside the other view is not visible.
-            h, w = b["image"].shape[-2:]
-            m = out.maps[-1].detach()
-            in_view = (m[:, 0] >= -0.5) & (m[:, 0] <= w - 0.5) & (m[:, 1] >= -0.5) & (m[:, 1] <= h - 0.5)
-            loss = loss + cfg.w_vis * sum(visibility_loss(out.visibility[i], in_view) for i in (0, -1))
-        else:
-            use_init = np.random.default_rng([cfg.seed, step, 2]).random() < cfg.p_init
-            out = net(b["marker"], b["image"], b["init"] if use_init else None)
-            loss = sequence_l1_loss(out.maps, b["map"], b["valid"], cfg.gamma)
-            # the global match's peak (stage 0) and the last stage both learn visibility
-            loss = loss + cfg.w_vis * sum(visibility_loss(out.visibility[i], b["valid"]) for i in (0, -1))
-            loss = loss + cfg.w_match * match_loss(out.match_logits, b["map"], b["valid"],
-                                                   b["image"].shape[-2:])
+        loss = net(b)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss became {loss.item()} at step {step}")
         opt.zero_grad(set_to_none=True)
@@ -355,8 +406,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
             rate = model_steps / (time.time() - t0)
             bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{rate:.2f} step/s")
             bar.update(1)
-            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0],
-                   "init": bool(use_init), "sed": "F" in b}
+            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], "sed": "F" in b}
             if step % cfg.val_every == 0 or step == cfg.steps:
                 rec.update(validate(model, val))
                 if rec["score"] > best["score"]:

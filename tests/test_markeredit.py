@@ -60,13 +60,15 @@ def test_track_writes_json_and_csv_that_follow_the_marker(clip, tmp_path):
                 "-o", out, "--csv", pins, "--quiet")
     assert r.returncode == 0, r.stderr
     data = json.loads(out.read_text())
-    assert len(data["frames"]) == 12 and data["fps"] == 10
-    for f in data["frames"]:
+    assert data["fps"] == 10 and len(data["tracks"]) == 1
+    frames = data["tracks"][0]["frames"]
+    assert len(frames) == 12 and data["tracks"][0]["marker_size"] == [320, 240]
+    for f in frames:
         assert f["visible"]
         truth = marker_corners(shifted(f["index"]), 240, 320)
         assert np.abs(np.array(f["corners"]) - truth).max() < 2.0
     rows = list(csv.DictReader(pins.open()))
-    assert len(rows) == 12 and abs(float(rows[5]["x_tl"]) - data["frames"][5]["corners"][0][0]) < 1e-2
+    assert len(rows) == 12 and abs(float(rows[5]["x_tl"]) - frames[5]["corners"][0][0]) < 1e-2
 
 
 def test_track_marker_never_visible(clip, tmp_path):
@@ -75,7 +77,8 @@ def test_track_marker_never_visible(clip, tmp_path):
     r = run_cli("markeredit", "track", clip / "clip.mp4", "--marker", tmp_path / "flat.png",
                 "-o", tmp_path / "t.json", "--quiet")
     assert r.returncode == 3 and "not found in" in r.stderr
-    assert not any(f["visible"] for f in json.loads((tmp_path / "t.json").read_text())["frames"])
+    track = json.loads((tmp_path / "t.json").read_text())["tracks"][0]
+    assert not any(f["visible"] for f in track["frames"])
 
 
 def test_track_bad_inputs(clip, tmp_path):
@@ -151,9 +154,10 @@ def test_track_saves_dense_maps(clip, tmp_path):
                 tmp_path / "t.json", "--maps", tmp_path / "maps.npz", "--stride", 16, "--quiet")
     assert r.returncode == 0, r.stderr
     z = np.load(tmp_path / "maps.npz")
-    assert z["maps"].shape == (12, 15, 20, 2) and int(z["stride"]) == 16
+    assert z["maps_0"].shape == (12, 15, 20, 2) and int(z["stride"]) == 16
+    assert list(z["marker_size_0"]) == [320, 240]
     truth = homography_map(shifted(7), 240, 320)[::16, ::16]
-    assert np.abs(z["maps"][7] - truth).max() < 2.0
+    assert np.abs(z["maps_0"][7] - truth).max() < 2.0
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
@@ -228,3 +232,112 @@ def test_videos_without_frames_or_cut_short(clip, tmp_path):
                     "--ad", clip / "ad.png", "-o", tmp_path / f"out_{name}", "--quiet")
         assert_clean_error(r, words)
         assert not (tmp_path / f"out_{name}").exists()
+
+
+def two_posters(t: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Two posters moving apart, a up and b down; rendered at 4x and area-averaged."""
+    from nm_core.geometry import scale_matrix
+
+    Ha = np.array([[0.84, 0, 10.0], [0, 0.84, 60.0 - 4 * t], [0, 0, 1]])
+    Hb = np.array([[0.84, 0.06, 175.0], [-0.06, 0.84, 40.0 + 8 * t], [0, 0, 1]])
+    out = BG.astype(np.float32)
+    for pic, H in ((a, Ha), (b, Hb)):
+        H4 = scale_matrix(4, 4) @ H
+        w = cv2.warpPerspective(pic, H4, (1280, 960)).astype(np.float32)
+        m = cv2.warpPerspective(np.ones(pic.shape[:2], np.float32), H4, (1280, 960))
+        w = cv2.resize(w, (320, 240), interpolation=cv2.INTER_AREA)
+        m = cv2.resize(m, (320, 240), interpolation=cv2.INTER_AREA)[..., None]
+        out = out * (1 - m) + w
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8), Ha, Hb
+
+
+@pytest.fixture(scope="module")
+def pair_clip(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pair")
+    a = make_poster(np.random.default_rng(11), 120, 160)
+    b = make_poster(np.random.default_rng(12), 120, 160)
+    save_image(d / "a.png", a)
+    save_image(d / "b.png", b)
+    save_image(d / "ad_a.png", np.full((120, 160, 3), (250, 20, 20), np.uint8))
+    save_image(d / "ad_b.png", np.full((120, 160, 3), (20, 20, 250), np.uint8))
+    w = imageio_ffmpeg.write_frames(str(d / "pair.mp4"), (320, 240), fps=10, quality=None,
+                                    output_params=["-crf", "10"], macro_block_size=1, ffmpeg_log_level="error")
+    w.send(None)
+    for t in range(8):
+        w.send(np.ascontiguousarray(two_posters(t, a, b)[0]))
+    w.close()
+    return d, a, b
+
+
+def test_several_markers_in_one_pass(pair_clip, tmp_path):
+    """Two markers, each with its own ad and track, moving apart."""
+    from markeredit.video import read_frames
+    from nm_core.geometry import apply_homography
+
+    d, a, b = pair_clip
+    r = run_cli("markeredit", "track", d / "pair.mp4", "--marker", d / "a.png", "--marker", d / "b.png",
+                "-o", tmp_path / "t.json", "--csv", tmp_path / "t.csv", "--quiet")
+    assert r.returncode == 0, r.stderr
+    tracks = json.loads((tmp_path / "t.json").read_text())["tracks"]
+    assert [t["marker"] for t in tracks] == [str(d / "a.png"), str(d / "b.png")]
+    for k, t in enumerate(tracks):
+        for f in t["frames"]:
+            H = two_posters(f["index"], a, b)[1 + k]
+            assert np.abs(np.array(f["corners"]) - marker_corners(H, 120, 160)).max() < 2.0
+    rows = list(csv.DictReader((tmp_path / "t.csv").open()))
+    assert sorted({r["marker"] for r in rows}) == ["0", "1"] and len(rows) == 16
+
+    out = tmp_path / "ads.mp4"
+    r = run_cli("markeredit", "insert-ad", d / "pair.mp4", "--marker", d / "a.png", "--ad", d / "ad_a.png",
+                "--marker", d / "b.png", "--ad", d / "ad_b.png", "-o", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    for t, frame in enumerate(read_frames(out)):
+        _, Ha, Hb = two_posters(t, a, b)
+        for H, channel in ((Ha, 0), (Hb, 2)):
+            x, y = np.round(apply_homography(H, np.array([[80.0, 60.0]]))[0]).astype(int)
+            px = frame[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3).mean(0)
+            assert px[channel] > 200 and px[2 - channel] < 60, (t, channel, px)
+    r = run_cli("markeredit", "insert-ad", d / "pair.mp4", "--marker", d / "a.png", "--ad", d / "ad_a.png",
+                "--marker", d / "b.png", "-o", tmp_path / "x.mp4", "--quiet")
+    assert_clean_error(r, "one --ad per --marker")
+
+
+def test_track_on_a_photo(pair_clip, tmp_path):
+    d, a, b = pair_clip
+    photo, Ha, Hb = two_posters(3, a, b)
+    save_image(tmp_path / "photo.png", photo)
+    r = run_cli("markeredit", "track", tmp_path / "photo.png", "--marker", d / "a.png", "--marker", d / "b.png",
+                "-o", tmp_path / "t.json", "--maps", tmp_path / "m.npz", "--quiet")
+    assert r.returncode == 0, r.stderr
+    tracks = json.loads((tmp_path / "t.json").read_text())["tracks"]
+    for t, H in zip(tracks, (Ha, Hb)):
+        assert len(t["frames"]) == 1 and t["frames"][0]["visible"]
+        assert np.abs(np.array(t["frames"][0]["corners"]) - marker_corners(H, 120, 160)).max() < 2.0
+    z = np.load(tmp_path / "m.npz")
+    assert z["maps_1"].shape == (1, 15, 20, 2)
+
+
+def test_an_occluder_stays_in_front_of_the_ad(clip, tmp_path):
+    """A hand-like blob over the poster: with the matte the blob survives the insert,
+    without it the ad covers it."""
+    from nm_core.images import load_image
+
+    frame = render(load_image(clip / "marker.png"), BG, 3)
+    occluder = np.zeros(frame.shape[:2], np.uint8)
+    cv2.ellipse(occluder, (150, 110), (22, 40), 20, 0, 360, 1, -1)
+    frame[occluder > 0] = (205, 160, 130)   # skin-like, flat
+    save_image(tmp_path / "photo.png", frame)
+    inside = cv2.erode(occluder, np.ones((7, 7), np.uint8)).astype(bool)
+    ring = (cv2.dilate(occluder, np.ones((25, 25), np.uint8)) - cv2.dilate(occluder, np.ones((9, 9), np.uint8))).astype(bool)
+    ad = load_image(clip / "ad.png")
+    twin = render(ad, BG, 3)
+    err = {}
+    for mode in ("on", "off"):
+        out = tmp_path / f"{mode}.png"
+        r = run_cli("markeredit", "insert-ad", tmp_path / "photo.png", "--marker", clip / "marker.png",
+                    "--ad", clip / "ad.png", "-o", out, "--occlusion", mode, "--quiet")
+        assert r.returncode == 0, r.stderr
+        o = load_image(out).astype(float)
+        err[mode] = (np.abs(o - frame)[inside].mean(), np.abs(o - twin)[ring].mean())
+    assert err["on"][0] < 5 and err["off"][0] > 30, err       # the occluder kept, or painted over
+    assert err["on"][1] < 6, err                               # the ad still shows around it

@@ -32,14 +32,38 @@ def test_neural_matchers_honour_the_contract(tiny_weights, pair, method):
     assert c.homography is None or c.homography.shape == (3, 3)
 
 
-def test_an_exact_warm_start_survives_upsampling(tiny_weights, pair):
-    """Only the network's change is upsampled: with its step zeroed, the start comes back
-    exactly at full resolution, however coarse the network's working size."""
+def test_an_exact_start_survives_rectification_and_upsampling(tiny_weights):
+    """Only the network's residual is upsampled and composed with the start: with its step
+    zeroed, a right start comes back exactly at full resolution, through both passes,
+    however coarse the network's working size."""
+    from dataclasses import replace
+
+    from nm_core.synth.warps import WarpConfig
+
+    cfg = replace(config_for("none", (120, 160), (90, 120)), warp=WarpConfig(kinds=("homography",)))
+    p = make_pair(ImagePool("builtin:test"), cfg, 0, 4)
     m = nm_core.load_matcher("neural-only", weights=str(tiny_weights))
-    for p in m.model.update.step.parameters():
-        p.data.zero_()
-    c = m.match(pair.marker, pair.image, init=pair.map)
-    np.testing.assert_allclose(c.map, pair.map, atol=1e-3)
+    for q in m.model.update.step.parameters():
+        q.data.zero_()
+    c = m.match(p.marker, p.image, init=p.map)
+    np.testing.assert_allclose(c.map, p.map, atol=2e-3)
+
+
+def test_the_training_target_puts_each_marker_pixel_on_itself():
+    """In the image rectified by a wrong start, the target of every visible marker pixel
+    reads that pixel back (no photometric change, so only resampling differs)."""
+    from nm_core.geometry import sample
+    from nm_core.train import flying_sample, perturbed_homography
+
+    p = make_pair(ImagePool("builtin:test"), config_for("none", (240, 320), (120, 160)), 3, 1)
+    H0 = perturbed_homography(p.map, p.valid, np.random.default_rng(0), (4.0, 5.0, 6.0))
+    s = flying_sample(p, H0, (64, 80))
+    marker, rect = (s[k].permute(1, 2, 0).numpy() for k in ("marker", "rect"))
+    target, valid = s["target"].permute(1, 2, 0).numpy(), s["valid"].numpy()
+    assert valid.mean() > 0.5
+    at_target = np.abs(sample(rect, target) - marker)[valid].mean()
+    at_start = np.abs(rect - marker)[valid].mean()
+    assert at_target < 0.03 < at_start
 
 
 def test_bad_weights_are_clear_errors(tmp_path, pair):

@@ -38,6 +38,12 @@ def identity_map(b: int, h: int, w: int, image_hw: tuple[int, int], device) -> t
     return torch.stack([gx, gy], 0).expand(b, 2, h, w)
 
 
+def warp_points(M: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Points ``(B, 2, H, W)`` through homographies ``(B, 3, 3)`` -> ``(B, 2, H, W)``."""
+    p = torch.einsum("bij,bjhw->bihw", M[:, :, :2].to(m.dtype), m) + M[:, :, 2:, None].to(m.dtype)
+    return p[:, :2] / p[:, 2:]
+
+
 def to_eighth(m: torch.Tensor) -> torch.Tensor:
     """A full-resolution map ``(B, 2, H, W)`` -> ``(B, 2, H/8, W/8)`` in 1/8 image pixels."""
     return (F.avg_pool2d(m, 8) + 0.5) / 8 - 0.5
@@ -71,7 +77,7 @@ class MarkerNet(nn.Module):
         """marker ``(B, 3, Hm, Wm)``, image ``(B, 3, Hi, Wi)`` in [0, 1], sides multiples of 8;
         init: optional ``(B, 2, Hm, Wm)`` starting map in image pixels."""
         cfg = self.cfg
-        iters = iters or cfg.iters
+        iters = cfg.iters if iters is None else iters
         B, _, Hm, Wm = marker.shape
         Hi, Wi = image.shape[-2:]
         fm, fi = self.fnet(torch.cat([marker, image], 0)).split(B, 0) if marker.shape == image.shape \

@@ -1,0 +1,82 @@
+"""The occlusion matte: what stands in front of the marker stays in front of the insert.
+
+Where the frame disagrees with the marker as it should look there (the printed marker,
+warped and relit by the frame's own light), something covers it. The disagreement is
+measured against a tolerance that grows at the marker's edges (a sub-pixel misregistration
+shows there first), turned into a soft matte, cleaned of specks, and kept stable over time
+by hysteresis: a marker pixel that was covered in the last frame needs less evidence to
+stay covered, so the matte's border does not flicker, and nothing trails a moving
+occluder (there is no averaging over frames).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class OcclusionConfig:
+    noise: float = 14.0     # frame-vs-marker difference (8-bit levels) that is still the marker
+    edge: float = 0.35      # extra tolerance per level of the marker's local contrast
+    low: float = 1.0        # matte ramps from low to high times the tolerance ...
+    high: float = 2.0
+    keep: float = 0.6       # ... scaled by this where the last frame was covered (hysteresis)
+    cell: int = 4           # marker pixels per cell of the matte remembered between frames
+    min_area: int = 12      # covered blobs smaller than this (frame pixels) are noise
+
+
+class OcclusionMatte:
+    """The matte of one marker through a video; call once per frame, in order."""
+
+    def __init__(self, marker_hw: tuple[int, int], config: OcclusionConfig = OcclusionConfig()):
+        self.cfg = config
+        c = config.cell
+        self.grid = (-(-marker_hw[0] // c), -(-marker_hw[1] // c))
+        self.prev = np.zeros(self.grid, np.float32)   # last matte, in marker cells
+        self.last: tuple[tuple[int, int, int, int], np.ndarray] | None = None  # (roi, matte) for --debug
+
+    def reset(self) -> None:
+        self.prev[:] = 0
+        self.last = None
+
+    def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
+                 p: np.ndarray) -> np.ndarray:
+        """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
+        p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker).
+        Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
+        cfg = self.cfg
+        on = np.isfinite(p).all(-1)
+        luma = expected.mean(-1)
+        contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
+        tol = cfg.noise + cfg.edge * contrast
+        score = np.abs(frame - expected).max(-1) / tol
+        cells = np.floor(np.nan_to_num(p, nan=0.0) / cfg.cell).astype(np.int64)
+        cy = np.clip(cells[..., 1], 0, self.grid[0] - 1)
+        cx = np.clip(cells[..., 0], 0, self.grid[1] - 1)
+        was = np.where(on, self.prev[cy, cx], 0.0) > 0.5
+        lo = np.where(was, cfg.low * cfg.keep, cfg.low)
+        hi = np.where(was, cfg.high * cfg.keep, cfg.high)
+        m = np.clip((score - lo) / (hi - lo), 0, 1) * on
+        # Specks: open the hard core, drop small blobs, then soften by a pixel.
+        core = cv2.morphologyEx((m > 0.5).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+        small = np.zeros(n, bool)
+        small[1:] = stats[1:, cv2.CC_STAT_AREA] < cfg.min_area
+        core[small[lab]] = 0
+        core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)
+        m = np.maximum(np.where(keep, m, 0), core)
+        m = (cv2.GaussianBlur(m.astype(np.float32), (0, 0), 0.8) * on).astype(np.float32)
+        # Remember it per marker cell (mean over the frame pixels that fall in each cell).
+        idx = (cy * self.grid[1] + cx)[on]
+        size = self.grid[0] * self.grid[1]
+        cnt = np.bincount(idx, minlength=size)
+        tot = np.bincount(idx, weights=m[on], minlength=size)
+        seen = cnt > 0
+        prev = self.prev.reshape(-1)
+        prev[seen] = tot[seen] / cnt[seen]
+        prev[~seen] = 0
+        self.last = (roi, m)
+        return m
