@@ -1,15 +1,18 @@
 """Video benchmark with ground truth: insert-ad and track against a per-frame SIFT+H paste.
 
 Renders test videos from real photos (scikit-image's bundled samples): a poster moving in
-perspective over a panning background, in three variants (planar; strong lighting change over
-time and across the poster; bending), each with a ground-truth twin in which the poster is
-already replaced by the ad (same pose, bend, lighting and noise). Then runs `markeredit
-insert-ad` and `markeredit track` and reports, beside a per-frame SIFT+H paste (what an OpenCV
-user would write) run on the same videos:
+perspective over a panning background, in four variants (planar; strong lighting change over
+time and across the poster, down to 30% of the marker's brightness; bending; moving
+occluders, a pole and a hand, passing in front of it), each with a ground-truth twin in which
+the poster is already replaced by the ad (same pose, bend, lighting, occluders and noise).
+Then runs `markeredit insert-ad` (also with `--relight off` on the lighting variant and
+`--occlusion off` on the occluded one) and `markeredit track` and reports, beside a
+per-frame SIFT+H paste (what an OpenCV user would write) run on the same videos:
 
-  PSNR against the twin over the poster region (luma and RGB), corner RMSE of the track,
-  jitter (RMS of the second difference of the corner error over time), lost frames while the
-  poster is in view, and frames per second.
+  PSNR against the twin over the poster region (luma and RGB; mean over frames and the worst
+  frame), PSNR inside the occluders' area, corner RMSE of the track, jitter (RMS of the
+  second difference of the corner error over time), lost frames while the poster is in view,
+  and frames per second.
 
     python benchmarks/video_benchmark.py [--frames 60] [--method sift-h] [--out data/video_bench]
 """
@@ -42,11 +45,35 @@ MH, MW = 300, 400          # marker (poster) size
 @dataclass(frozen=True)
 class Variant:
     name: str
-    lighting: bool
-    bending: bool
+    lighting: bool = False
+    bending: bool = False
+    occluders: bool = False
+    blur: bool = False        # the shutter stays open the whole frame interval: motion blur
+    extra: tuple[tuple[str, ...], ...] = ()    # further insert-ad runs, by their extra options
 
 
-VARIANTS = (Variant("planar", False, False), Variant("lighting", True, False), Variant("bending", False, True))
+VARIANTS = (Variant("planar"), Variant("lighting", lighting=True, extra=(("--relight", "off"),)),
+            Variant("bending", bending=True),
+            Variant("occluded", occluders=True, extra=(("--occlusion", "off"),)),
+            Variant("motion-blur", blur=True, extra=(("--motion-blur", "off"),)))
+
+
+def occluders(t: float, texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What passes in front of the poster at time t: a textured pole sweeping across and a
+    skin-coloured hand drifting over it. Returns ``(rgb (H, W, 3) float32, alpha (H, W))``,
+    anti-aliased (drawn at 4x and area-averaged)."""
+    m = np.zeros((4 * H, 4 * W), np.uint8)
+    x = int(4 * (120 + 400 * t))
+    cv2.rectangle(m, (x, 0), (x + 4 * 34, 4 * H), 1, -1)
+    hand = np.zeros_like(m)
+    cx, cy = 4 * (W / 2 + 120 * np.cos(2 * np.pi * t)), 4 * (H / 2 + 50 * np.sin(2 * np.pi * t))
+    cv2.ellipse(hand, (int(cx), int(cy)), (4 * 34, 4 * 52), 25 + 30 * t, 0, 360, 1, -1)
+    a_pole = cv2.resize(m.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
+    a_hand = cv2.resize(hand.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
+    pole = cv2.resize(texture, (W, H)).astype(np.float32)
+    skin = np.float32([205, 150, 120]) * (0.9 + 0.1 * np.sin(np.arange(W) / 9.0))[None, :, None]
+    rgb = pole * (1 - a_hand[..., None]) + skin * a_hand[..., None]
+    return rgb, np.maximum(a_pole, a_hand)
 
 
 def pose(t: float) -> np.ndarray:
@@ -75,12 +102,13 @@ def bend(t: float) -> TPS:
 
 
 def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: np.ndarray,
-                backdrop: np.ndarray, seed: int = 0) -> dict:
+                backdrop: np.ndarray, texture: np.ndarray, seed: int = 0) -> dict:
     """Write ``video.mp4`` and the twin's frames (``twin.npy``, on disk) plus the truth."""
     folder.mkdir(parents=True, exist_ok=True)
     adl = fit_ad(ad, MH, MW, "stretch").rgb
     twin = np.lib.format.open_memmap(folder / "twin.npy", "w+", np.uint8, (n, H, W, 3))
     masks = np.lib.format.open_memmap(folder / "mask.npy", "w+", np.bool_, (n, H, W))
+    occ = np.lib.format.open_memmap(folder / "occluded.npy", "w+", np.bool_, (n, H, W))
     corners = np.zeros((n, 4, 2))
     writer = VideoWriter(folder / "video.mp4", W, H, 30, crf=8)
     bh, bw = backdrop.shape[:2]
@@ -91,9 +119,21 @@ def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: 
         bg = np.ascontiguousarray(backdrop[y0:y0 + H, x0:x0 + W])
         warp = Warp(pose(t), (MH, MW), bend(t) if variant.bending else None, "tps")
         frames = []
+        if variant.occluders:
+            orgb, oa = occluders(t, texture)
+        # motion blur: the average of sub-frame renders over one frame interval
+        dt = 1.0 / max(n - 1, 1)
+        subs = [Warp(pose(t + dt * (k / 4 - 0.5)), (MH, MW), None, "tps") for k in range(5)] \
+            if variant.blur else [warp]
         for pic in (poster, adl):
-            img, alpha = render(pic, bg, warp)
-            f = img.astype(np.float32)
+            f = np.zeros((H, W, 3), np.float32)
+            alpha = np.zeros((H, W), np.float32)
+            for sw in subs:
+                img, al = render(pic, bg, sw)
+                f += img.astype(np.float32) / len(subs)
+                alpha += al / len(subs)
+            if variant.occluders:
+                f = f * (1 - oa[..., None]) + orgb * oa[..., None]
             if variant.lighting:
                 # light falls to 30% of the marker's brightness and sweeps across the poster
                 gain = (1.0 - 0.7 * np.sin(np.pi * t)) * shading_field(np.random.default_rng(seed), H, W, 0.4)
@@ -103,10 +143,12 @@ def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: 
         writer.write(frames[0])
         twin[i] = frames[1]
         masks[i] = alpha > 0.5
+        occ[i] = (oa > 0.5) & masks[i] if variant.occluders else False
         corners[i] = marker_corners(pose(t), MH, MW)
     writer.close()
     twin.flush()
     masks.flush()
+    occ.flush()
     np.save(folder / "corners.npy", corners)
     return {"frames": n}
 
@@ -121,16 +163,22 @@ def score(out_video: Path, folder: Path, track_corners: np.ndarray | None, visib
           seconds: float) -> dict:
     twin = np.load(folder / "twin.npy", mmap_mode="r")
     masks = np.load(folder / "mask.npy", mmap_mode="r")
+    occ = np.load(folder / "occluded.npy", mmap_mode="r")
     truth = np.load(folder / "corners.npy")
     inner = lambda m: cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    y = lambda im: cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY)
     p_rgb, p_y = [], []
+    occ_se, occ_n = 0.0, 0
     for i, f in enumerate(read_frames(out_video)):
         m = inner(masks[i])
         p_rgb.append(psnr(f, twin[i], m))
-        y = lambda im: cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY)
         p_y.append(psnr(y(f), y(twin[i]), m))
+        o = inner(occ[i])
+        occ_se += float(((f.astype(np.float64) - twin[i])[o] ** 2).sum())
+        occ_n += int(o.sum()) * 3
     res = {"psnr_rgb": float(np.mean(p_rgb)), "psnr_luma": float(np.mean(p_y)),
-           "fps": len(p_rgb) / seconds}
+           "psnr_luma_worst": float(np.min(p_y)), "fps": len(p_rgb) / seconds,
+           "psnr_occluder": 10 * np.log10(255 ** 2 / max(occ_se / occ_n, 1e-12)) if occ_n else float("nan")}
     if track_corners is not None:
         err = track_corners - truth                                # (n, 4, 2)
         ok = visible
@@ -178,6 +226,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--method", default="sift-h")
     ap.add_argument("--out", default="data/video_bench")
+    ap.add_argument("--variants", help="comma-separated subset of " + ",".join(v.name for v in VARIANTS))
     args = ap.parse_args()
     out = Path(args.out)
     photos = dict(zip(("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"), _skimage_photos("test")))
@@ -186,30 +235,37 @@ def main() -> None:
     backdrop = cv2.resize(photos["rocket"], (1100, 735), interpolation=cv2.INTER_CUBIC)
     rows = []
     for v in VARIANTS:
+        if args.variants and v.name not in args.variants.split(","):
+            continue
         d = out / v.name
-        render_pair(v, args.frames, d, poster, ad, backdrop)
+        render_pair(v, args.frames, d, poster, ad, backdrop, photos["chelsea"])
         nm_core.save_image(d / "poster.png", poster)
         nm_core.save_image(d / "ad.png", ad)
-        secs = run_cli("insert-ad", d / "video.mp4", "--marker", d / "poster.png", "--ad", d / "ad.png",
-                       "-o", d / "insert.mp4", "--method", args.method, "--overwrite", "--quiet")
         tsecs = run_cli("track", d / "video.mp4", "--marker", d / "poster.png", "-o", d / "track.json",
                         "--method", args.method, "--overwrite", "--quiet")
         frames = json.loads((d / "track.json").read_text())["tracks"][0]["frames"]
         vis = np.array([f["visible"] for f in frames])
         corners = np.array([f["corners"] if f["visible"] else [[np.nan] * 2] * 4 for f in frames], float)
-        r = score(d / "insert.mp4", d, corners, vis, secs)
-        r["track_fps"] = len(frames) / tsecs
-        rows.append((v.name, f"markeredit ({args.method})", r))
+        for k, extra in enumerate(((), *v.extra)):
+            name = "insert.mp4" if not extra else f"insert_{k}.mp4"
+            secs = run_cli("insert-ad", d / "video.mp4", "--marker", d / "poster.png", "--ad", d / "ad.png",
+                           "-o", d / name, "--method", args.method, "--overwrite", "--quiet", *extra,
+                           *(("--debug", d / "debug.mp4") if not extra else ()))
+            r = score(d / name, d, corners, vis, secs)
+            r["track_fps"] = len(frames) / tsecs
+            rows.append((v.name, f"markeredit ({args.method}{', ' + ' '.join(extra) if extra else ''})", r))
         bc, bv, bs = sift_paste(d / "video.mp4", poster, ad, d / "baseline.mp4")
         rb = score(d / "baseline.mp4", d, bc, bv, bs)
         rb["track_fps"] = float("nan")
         rows.append((v.name, "per-frame SIFT+H paste", rb))
     print(f"{args.frames} frames per variant, {W}x{H}; PSNR over the poster region against the twin")
-    print("| variant | method | PSNR luma | PSNR RGB | corner RMSE (px) | jitter (px) | lost frames | fps insert-ad | fps track |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| variant | method | PSNR luma | worst frame | PSNR RGB | PSNR in occluders | corner RMSE (px) "
+          "| jitter (px) | lost frames | fps insert-ad | fps track |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, meth, r in rows:
-        print(f"| {name} | {meth} | {r['psnr_luma']:.2f} | {r['psnr_rgb']:.2f} | {r['corner_rmse']:.3f} "
-              f"| {r['jitter']:.3f} | {r['lost']} | {r['fps']:.1f} | {r['track_fps']:.1f} |")
+        occ = f"{r['psnr_occluder']:.2f}" if np.isfinite(r["psnr_occluder"]) else "-"
+        print(f"| {name} | {meth} | {r['psnr_luma']:.2f} | {r['psnr_luma_worst']:.2f} | {r['psnr_rgb']:.2f} | {occ} "
+              f"| {r['corner_rmse']:.3f} | {r['jitter']:.3f} | {r['lost']} | {r['fps']:.1f} | {r['track_fps']:.1f} |")
     (out / "results.json").write_text(json.dumps([{"variant": a, "method": b, **c} for a, b, c in rows], indent=1))
 
 

@@ -37,6 +37,10 @@ def _video_out(p: argparse.ArgumentParser) -> None:
                    help="give the insert the light the marker is under (default on)")
     p.add_argument("--occlusion", default="on", choices=("on", "off"),
                    help="keep what covers the marker in front of the insert (default on)")
+    p.add_argument("--motion-blur", default="on", choices=("on", "off"),
+                   help="blur the insert as the frame blurs the moving marker (default on)")
+    p.add_argument("--grain", default="off", choices=("on", "off"),
+                   help="add the frame's noise, measured on the marker, to the insert (default off)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,7 +156,8 @@ def cmd_insert_ad(a) -> int:
     if len(a.marker) != len(a.ad):
         raise ValueError(f"give one --ad per --marker ({len(a.marker)} markers, {len(a.ad)} ads)")
     markers, ads = [load_image(m) for m in a.marker], [load_image(x) for x in a.ad]
-    opts = dict(fit=a.fit, planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on")
+    opts = dict(fit=a.fit, planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on",
+                grain=a.grain == "on")
     if is_image(a.video):  # a photo: image in, image out
         from nm_core.images import save_image
         from nm_core.outputs import atomic_output
@@ -171,7 +176,8 @@ def cmd_insert_ad(a) -> int:
 
     probe(a.video)
     _check_outputs(a, a.output, a.debug)
-    r = insert_ad(a.video, markers, ads, a.output, _matcher(a), crf=a.crf, overwrite=a.overwrite,
+    r = insert_ad(a.video, markers, ads, a.output, _matcher(a), motion_blur=a.motion_blur == "on",
+                  crf=a.crf, overwrite=a.overwrite,
                   progress=not a.quiet, inputs=(*a.marker, *a.ad), debug=a.debug, **opts)
     return _report(a, "ad inserted in", r.visible, r.frames, a.output)
 
@@ -190,7 +196,7 @@ def cmd_propagate(a) -> int:
     _check_outputs(a, a.output, a.debug)
     r = propagate(a.video, edits, a.output, _matcher(a), keyframe=a.keyframe, regions=a.region,
                   planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on",
-                  crf=a.crf, overwrite=a.overwrite, progress=not a.quiet, inputs=tuple(a.marker),
+                  motion_blur=a.motion_blur == "on", grain=a.grain == "on", crf=a.crf, overwrite=a.overwrite, progress=not a.quiet, inputs=tuple(a.marker),
                   debug=a.debug)
     return _report(a, "edit carried to", r.visible, r.frames, a.output)
 

@@ -11,12 +11,14 @@ import cv2
 import numpy as np
 
 from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample
+from nm_core.synth.photometric import motion_blur
 
 from .occlusion import OcclusionMatte
 from .tracker import TrackState
 from .track import marker_corners
 
 FITS = ("stretch", "contain", "cover")
+PLAINLY_NOT_MARKER = 42.0   # 8-bit levels off the relit marker: surely something else (an occluder)
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,7 @@ def _roi(m: np.ndarray | None, homography: np.ndarray, hm: int, wm: int, H: int,
 
 
 def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple[int, int],
-                  planar: bool) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+                  planar: bool, pad: int = 4) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
     """For the frame pixels the marker covers: their marker coordinates.
 
     Returns ``(roi, coords (y1-y0, x1-x0, 2))`` with NaN where the marker is absent, or None.
@@ -75,7 +77,7 @@ def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple
     hm, wm = marker_hw
     H, W = frame_hw
     planar = planar or state.map is None
-    roi = _roi(None if planar else state.map, state.homography, hm, wm, H, W)
+    roi = _roi(None if planar else state.map, state.homography, hm, wm, H, W, pad)
     if roi is None:
         return None
     x0, y0, x1, y1 = roi
@@ -116,16 +118,54 @@ def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, 
     return np.clip(gain, 0.02, 4.0)
 
 
+def blur_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
+                motion: tuple[float, float]) -> float:
+    """How much motion blur the frame shows on the marker: the length (frame pixels) along
+    ``motion`` (the marker's displacement since the last frame) whose blur of the sharp
+    ``expected`` marker ``(h, w, 3)`` best matches ``frame`` on the ``usable`` pixels. Tried
+    at 0, 1/4, ... 1 of the displacement (shutters from none to fully open); 0 unless a
+    longer blur fits clearly better."""
+    speed = float(np.hypot(*motion))
+    angle = float(np.arctan2(motion[1], motion[0]))
+    inner = cv2.erode(usable.astype(np.uint8), np.ones((3, 3), np.uint8),
+                      iterations=int(np.ceil(speed / 2)) + 1).astype(bool)
+    if speed < 1.5 or inner.sum() < 50:
+        return 0.0
+    best, best_err = 0.0, float(np.abs(frame - expected).max(-1)[inner].mean())
+    for f in (0.25, 0.5, 0.75, 1.0):
+        L = f * speed
+        if L < 1.5:
+            continue
+        err = float(np.abs(frame - motion_blur(expected, L, angle)).max(-1)[inner].mean())
+        if err < 0.97 * best_err:
+            best, best_err = L, err
+    return best
+
+
+def marker_motion(prev: TrackState | None, state: TrackState, marker_hw: tuple[int, int]) -> tuple[float, float] | None:
+    """The marker centre's displacement ``(dx, dy)`` in frame pixels from ``prev`` to
+    ``state`` (consecutive frames), or None when either is not visible."""
+    if prev is None or not prev.visible or not state.visible:
+        return None
+    c = np.array([[marker_hw[1] / 2 - 0.5, marker_hw[0] / 2 - 0.5]])
+    d = apply_homography(state.homography, c)[0] - apply_homography(prev.homography, c)[0]
+    return (float(d[0]), float(d[1])) if np.isfinite(d).all() else None
+
+
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
-              occlusion: OcclusionMatte | None = None) -> np.ndarray:
+              occlusion: OcclusionMatte | None = None, motion: tuple[float, float] | None = None,
+              grain: bool = False) -> np.ndarray:
     """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
 
     Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
     feathered over about ``edge_px`` frame pixels. With ``marker`` (the picture as printed):
     if ``relight``, the layer takes the spatially varying gain and colour cast that the frame
     shows on the marker (see ``shading``); with ``occlusion``, whatever covers the marker
-    stays in front of the layer (see ``occlusion.OcclusionMatte``).
+    stays in front of the layer (see ``occlusion.OcclusionMatte``); with ``motion`` (the
+    marker's displacement in frame pixels since the last frame), the layer gets the motion
+    blur the frame shows on the marker (see ``blur_length``); with ``grain``, the frame's
+    noise, measured on the marker, is added to the layer.
     """
     if occlusion is not None:
         occlusion.last = None
@@ -134,7 +174,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             occlusion.reset()
         return frame
     hm, wm = layer.alpha.shape
-    got = marker_coords(state, (hm, wm), frame.shape[:2], planar)
+    pad = 4 + int(np.ceil(np.hypot(*motion))) if motion is not None else 4
+    got = marker_coords(state, (hm, wm), frame.shape[:2], planar, pad)
     if got is None:
         return frame
     (x0, y0, x1, y1), p = got
@@ -153,20 +194,43 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         a = a * np.clip(sample(state.confidence.astype(np.float32), p) * 2 - 0.5, 0, 1)
     out = frame.copy()
     roi = out[y0:y1, x0:x1].astype(np.float32)
-    if marker is not None and (relight or occlusion is not None):
+    matte = None
+    noise = 0.0
+    if marker is not None and (relight or occlusion is not None or motion is not None or grain):
         seen = sample(prefilter(marker, scale), p).astype(np.float32)
         covered = (a > 0.99) & np.isfinite(p).all(-1)
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
             gain = shading(roi, seen, covered, sigma)
+            # Light measured on what is plainly the marker (then the matte against it).
+            rough = np.abs(roi - seen * gain).max(-1) > PLAINLY_NOT_MARKER
+            clean = covered & ~rough
+            if clean.any():
+                gain = shading(roi, seen, clean, sigma)
+            expected = seen * gain
+            if motion is not None:
+                L = blur_length(roi, expected, clean, motion)
+                if L > 0:
+                    angle = float(np.arctan2(motion[1], motion[0]))
+                    expected = motion_blur(expected, L, angle)
+                    # premultiplied, so the outline blurs without dark fringes
+                    ab = motion_blur(a, L, angle)
+                    col = motion_blur(col * a[..., None], L, angle) / np.maximum(ab, 1e-4)[..., None]
+                    gain = motion_blur(gain, L, angle)
+                    a = ab
             if occlusion is not None:
-                # Light measured on what is plainly the marker, then the matte against it.
-                rough = np.abs(roi - seen * gain).max(-1) > 3 * occlusion.cfg.noise
-                if (covered & ~rough).any():
-                    gain = shading(roi, seen, covered & ~rough, sigma)
-                a = a * (1 - occlusion((x0, y0, x1, y1), roi, seen * gain, p))
+                matte = occlusion((x0, y0, x1, y1), roi, expected, p)
             if relight:
                 col = col * gain
+            if grain:
+                r = (roi - expected).mean(-1)
+                hp = (r - cv2.GaussianBlur(r, (0, 0), 1.5))[clean]
+                noise = 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) * 1.25 if hp.size > 50 else 0.0
+    if matte is not None:
+        a = a * (1 - matte)
+    if noise > 0:
+        rng = np.random.default_rng([state.index, x0, y0])
+        col = col + rng.normal(0, noise, col.shape).astype(np.float32)
     a = (a * state.alpha)[..., None]
     out[y0:y1, x0:x1] = np.clip(roi * (1 - a) + col * a + 0.5, 0, 255).astype(np.uint8)
     return out

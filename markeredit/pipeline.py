@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .composite import Layer, composite, debug_frame, fit_ad
+from .composite import Layer, composite, debug_frame, fit_ad, marker_motion
 from .occlusion import OcclusionMatte
 from .track import FrameTrack, marker_corners
 from .tracker import MarkerTracker, TrackerConfig, TrackState, track_many
@@ -206,14 +206,16 @@ def _debug_writer(debug, info, inputs, overwrite, crf):
 
 def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray],
               output: str | os.PathLike, matcher, fit: str = "stretch", planar: bool = False,
-              relight: bool = True, occlusion: bool = True, crf: int = 18, overwrite: bool = False,
+              relight: bool = True, occlusion: bool = True, motion_blur: bool = True, grain: bool = False,
+              crf: int = 18, overwrite: bool = False,
               config: TrackerConfig = TrackerConfig(), progress: bool = True,
               inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
     """Replace each marker by its ad in every frame where it is visible (markers and ads in
     pairs, each marker with its own tracker); other frames pass through untouched. The
     output keeps the size, rate, frame count and audio of the input.
     relight: the ad takes the marker's light; occlusion: what covers the marker stays in
-    front. debug: also write the debug view (see composite.debug_frame) to this video."""
+    front; motion_blur: the ad blurs as the marker does; grain: the frame's noise is added to
+    the ad. debug: also write the debug view (see composite.debug_frame) to this video."""
     if len(markers) != len(ads) or not markers:
         raise ValueError(f"give one ad per marker ({len(markers)} markers, {len(ads)} ads)")
     info = probe(video)
@@ -221,6 +223,7 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
     trackers = [MarkerTracker(matcher, m, info.fps, config) for m in markers]
     occs = [OcclusionMatte(m.shape[:2]) if occlusion else None for m in markers]
     seen, n = [0] * len(markers), 0
+    last: list[TrackState | None] = [None] * len(markers)
     ins = (video, *inputs)
     with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as w, \
             _debug_writer(debug, info, ins, overwrite, crf) as dbg:
@@ -230,8 +233,10 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
             out, view = frame, frame
             for k, s in enumerate(states):
                 seen[k] += s.visible
+                mv = marker_motion(last[k], s, markers[k].shape[:2]) if motion_blur else None
+                last[k] = s
                 out = composite(out, layers[k], s, planar, marker=markers[k], relight=relight,
-                                occlusion=occs[k])
+                                occlusion=occs[k], motion=mv, grain=grain)
                 if dbg is not None:
                     view = debug_frame(view, s, markers[k].shape[:2], planar, occs[k], row=k)
             w.write(out)
@@ -242,7 +247,7 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
 
 def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray], matcher,
                     fit: str = "stretch", planar: bool = False, relight: bool = True,
-                    occlusion: bool = True) -> tuple[np.ndarray, list[TrackState], np.ndarray]:
+                    occlusion: bool = True, grain: bool = False) -> tuple[np.ndarray, list[TrackState], np.ndarray]:
     """insert-ad on one photo: ``(the photo with the ads, each marker's state in it, the
     debug view)``."""
     if len(markers) != len(ads) or not markers:
@@ -252,7 +257,7 @@ def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Seque
         s = MarkerTracker(matcher, marker, 1.0).update(image)
         occ = OcclusionMatte(marker.shape[:2]) if occlusion else None
         out = composite(out, fit_ad(ad, *marker.shape[:2], fit), s, planar, marker=marker,
-                        relight=relight, occlusion=occ)
+                        relight=relight, occlusion=occ, grain=grain)
         view = debug_frame(view, s, marker.shape[:2], planar, occ, row=len(states))
         states.append(s)
     return out, states, view
@@ -297,9 +302,10 @@ def default_region(alpha: np.ndarray, margin: float = 0.6, min_side: int = 96) -
 def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.ndarray | None]],
               output: str | os.PathLike, matcher, keyframe: int = 0,
               regions: Sequence[tuple[int, int, int, int] | None] | None = None, planar: bool = False,
-              relight: bool = True, occlusion: bool = True, crf: int = 18, overwrite: bool = False,
-              config: TrackerConfig = TrackerConfig(), progress: bool = True,
-              inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
+              relight: bool = True, occlusion: bool = True, motion_blur: bool = True, grain: bool = False,
+              crf: int = 18, overwrite: bool = False, config: TrackerConfig = TrackerConfig(),
+              progress: bool = True, inputs: tuple = (),
+              debug: str | os.PathLike | None = None) -> RunSummary:
     """Carry edits drawn on frame ``keyframe`` to every other frame, following the surface.
 
     edits: ``(rgb, alpha)`` pairs, each the edited keyframe (alpha None: what changed is the
@@ -366,6 +372,7 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
         trackers = [MarkerTracker(matcher, m, info.fps, config, shown=True) for m in markers]
         occs = [OcclusionMatte(m.shape[:2]) if occlusion else None for m in markers]
         seen, n = [0] * K, 0
+        last: list[TrackState | None] = [None] * K
         ins = (video, *inputs)
         with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as wr, \
                 _debug_writer(debug, info, ins, overwrite, crf) as dbg:
@@ -390,9 +397,12 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
                     if key_pass:
                         s = TrackState(i, None, None, places[k], True, 1.0, 1.0, False)
                     seen[k] += s.visible
+                    mv = marker_motion(last[k], s, markers[k].shape[:2]) if motion_blur else None
+                    last[k] = s
                     out = composite(out, layers[k], s, planar or key_pass, marker=markers[k],
                                     relight=relight and not key_pass,
-                                    occlusion=None if key_pass else occs[k])
+                                    occlusion=None if key_pass else occs[k],
+                                    motion=None if key_pass else mv, grain=grain and not key_pass)
                     if dbg is not None:
                         view = debug_frame(view, s, markers[k].shape[:2], planar or key_pass,
                                            None if key_pass else occs[k], row=k)

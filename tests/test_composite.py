@@ -1,0 +1,41 @@
+import numpy as np
+
+from markeredit.composite import Layer, blur_length, composite
+from markeredit.tracker import TrackState
+from nm_core.synth.photometric import motion_blur
+from nm_core.synth.posters import make_poster
+
+
+def _state(H):
+    return TrackState(5, None, None, H, True, 1.0, 1.0, False)
+
+
+def test_blur_length_finds_the_frame_s_own_motion_blur():
+    marker = make_poster(np.random.default_rng(3), 120, 160).astype(np.float32)
+    usable = np.ones(marker.shape[:2], bool)
+    blurred = motion_blur(marker, 6.0, 0.0)
+    assert blur_length(blurred, marker, usable, (8.0, 0.0)) == 6.0      # 3/4 of the motion
+    assert blur_length(marker, marker, usable, (8.0, 0.0)) == 0.0       # a sharp frame stays sharp
+    assert blur_length(blurred, marker, usable, (0.5, 0.0)) == 0.0      # no motion, no blur
+
+
+def test_motion_blur_and_grain_reach_the_insert():
+    """A blurred, noisy frame of the marker: the ad gets the same blur and noise."""
+    rng = np.random.default_rng(0)
+    marker = make_poster(np.random.default_rng(4), 120, 160)
+    H = np.array([[1.0, 0, 40], [0, 1.0, 30], [0, 0, 1]])
+    frame = np.full((200, 240, 3), 128, np.float32)
+    frame[30:150, 40:200] = motion_blur(marker.astype(np.float32), 6.0, 0.0)
+    frame = np.clip(frame + rng.normal(0, 4.0, frame.shape), 0, 255).astype(np.uint8)
+    ad = np.full((120, 160, 3), 100, np.uint8)
+    ad[:, ::16] = 255                      # thin vertical lines: blur spreads them
+    layer = Layer(ad, np.ones((120, 160), np.float32))
+    sharp = composite(frame, layer, _state(H), marker=marker, relight=False).astype(float)
+    moving = composite(frame, layer, _state(H), marker=marker, relight=False, motion=(8.0, 0.0)).astype(float)
+    grainy = composite(frame, layer, _state(H), marker=marker, relight=False, grain=True).astype(float)
+    inner = (slice(50, 130), slice(60, 180))
+    # the lines keep their peak when sharp and spread out with a 6-px blur (100 + 155/6 or so)
+    assert sharp[inner].max() > 250 and moving[inner][..., 0].max() < 150
+    # the added grain is about the frame's noise (4 levels)
+    flat = grainy[inner][:, :, 0][:, [c for c in range(120) if (c + 60 - 40) % 16 not in (0, 15, 1)]]
+    assert 2.5 < flat.std() < 6.0
