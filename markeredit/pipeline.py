@@ -33,10 +33,17 @@ class DiskArray:
     def __init__(self, path: Path, shape: tuple[int, ...], dtype):
         self.shape, self.dtype = tuple(shape), np.dtype(dtype)
         self.size = int(np.prod(self.shape)) * self.dtype.itemsize
+        self.path = str(path)
         self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
 
     def __setitem__(self, i: int, a: np.ndarray) -> None:
-        os.pwrite(self.fd, np.ascontiguousarray(a, dtype=self.dtype).tobytes(), i * self.size)
+        data = np.ascontiguousarray(a, dtype=self.dtype).tobytes()
+        try:
+            n = os.pwrite(self.fd, data, i * self.size)
+        except OSError as e:
+            raise OSError(e.errno, f"writing temporary data failed ({e.strerror})", self.path) from None
+        if n != len(data):
+            raise OSError(28, "writing temporary data failed (short write; is the disk full?)", self.path)
 
     def __getitem__(self, i: int) -> np.ndarray:
         return np.frombuffer(os.pread(self.fd, self.size, i * self.size), self.dtype).reshape(self.shape)

@@ -135,6 +135,21 @@ class VideoWriter:
         self._gen.close()
 
 
+def verify_written(tmp: str | os.PathLike, frames: int, path: str | os.PathLike) -> None:
+    """Raise VideoError naming ``path`` unless the encoded file ``tmp`` holds ``frames``
+    frames."""
+    import imageio_ffmpeg
+
+    try:
+        with held_signals():
+            n, _ = imageio_ffmpeg.count_frames_and_secs(str(tmp))
+    except (RuntimeError, OSError):
+        n = None
+    if n != frames:
+        got = "an unreadable file" if n is None else f"{n} of {frames} frames"
+        raise VideoError(f"{path}: writing the video failed ({got} written; is the disk full?)")
+
+
 @contextlib.contextmanager
 def atomic_video(path: str | os.PathLike, like: VideoInfo, *, inputs: tuple = (), overwrite: bool = False,
                  crf: int = 18) -> Iterator[VideoWriter]:
@@ -149,3 +164,5 @@ def atomic_video(path: str | os.PathLike, like: VideoInfo, *, inputs: tuple = ()
             yield w
         finally:
             w.close()
+        # ffmpeg does not always report a failed write (a full disk): check what landed.
+        verify_written(tmp, w.frames, path)

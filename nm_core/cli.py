@@ -234,7 +234,10 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
         print(f"{prog}: terminated", file=sys.stderr)
         return 143
     except (ValueError, OSError, RuntimeError) as e:
-        message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if isinstance(e, OSError) and e.filename and e.strerror:
+            message = f"{e.filename}: {e.strerror}"
+        else:
+            message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"{prog}: error: {message}", file=sys.stderr)
         return 1
 

@@ -94,4 +94,4 @@ def save_image(path: str | os.PathLike, img: np.ndarray) -> None:
     try:
         buf.tofile(p)
     except OSError as e:
-        raise ImageError(f"{p}: cannot write ({e.strerror})") from e
+        raise OSError(e.errno, f"writing failed ({e.strerror or e})", str(p)) from None

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import signal
 import shutil
@@ -39,6 +40,7 @@ def current_umask() -> int:
 
 
 HELD = frozenset({signal.SIGINT, signal.SIGTERM})
+FULL = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})   # the disk (or a quota) is full
 
 
 @contextlib.contextmanager
@@ -77,9 +79,13 @@ def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: boo
         os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would outlive the rename
         yield Path(tmp)
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        # errors of the temporary file are the output's, as far as the user can tell
+        if isinstance(e, OSError) and (e.filename == tmp or (e.errno in FULL and not e.filename)):
+            strerror = e.strerror if e.filename == tmp else f"writing failed ({e.strerror})"
+            raise OSError(e.errno, strerror, str(p)) from None
         raise
 
 
