@@ -85,7 +85,9 @@ def read_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
     """Yield the frames of a video as uint8 RGB ``(H, W, 3)``, decoding as it goes."""
     import imageio_ffmpeg
 
-    gen = imageio_ffmpeg.read_frames(str(path))
+    # passthrough: every decoded frame once (a variable-rate file would otherwise be resampled
+    # to a constant rate, dropping or repeating frames)
+    gen = imageio_ffmpeg.read_frames(str(path), output_params=["-fps_mode", "passthrough"])
     try:
         try:
             with held_signals():

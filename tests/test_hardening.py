@@ -40,3 +40,121 @@ def test_a_full_disk_midway_is_a_clean_error_and_leaves_nothing(clip, tmp_path, 
     assert ".part" not in lines[0]
     assert list(out.iterdir()) == []
     assert (clip / "clip.mp4").read_bytes() == before
+
+
+# ---------------------------------------------------------------------------- bad and odd inputs
+def _ffmpeg(*args):
+    import imageio_ffmpeg
+
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *map(str, args)], check=True)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "markeredit", *map(str, args), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+
+
+def _clean_error(r, *words):
+    assert r.returncode == 1, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_a_zero_frame_video_is_a_clean_error(clip, tmp_path):  # noqa: F811
+    _ffmpeg("-i", clip / "clip.mp4", "-an", "-c:v", "copy", "-frames:v", "0", tmp_path / "zero.mp4")
+    r = _cli("insert-ad", tmp_path / "zero.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
+             "-o", tmp_path / "o.mp4")
+    _clean_error(r, "zero.mp4")
+    assert not (tmp_path / "o.mp4").exists()
+
+
+def test_variable_frame_rate_keeps_every_frame(clip, tmp_path):  # noqa: F811
+    from markeredit.video import probe
+
+    # frames 6.. come twice as fast: a variable-rate file
+    _ffmpeg("-i", clip / "clip.mp4", "-vf", "setpts='if(lt(N,6),N/10,0.6+(N-6)/20)/TB'", "-fps_mode", "vfr",
+            "-c:v", "libx264", "-crf", "12", tmp_path / "vfr.mp4")
+    n = probe(tmp_path / "vfr.mp4").frames
+    r = _cli("insert-ad", tmp_path / "vfr.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
+             "-o", tmp_path / "o.mp4")
+    assert r.returncode == 0, r.stderr
+    assert n >= 10 and probe(tmp_path / "o.mp4").frames == n
+
+
+@pytest.mark.parametrize("size", [(321, 241), (64, 1)])
+def test_odd_and_one_pixel_tall_videos_keep_their_size(clip, tmp_path, size):  # noqa: F811
+    from markeredit.video import probe
+
+    w, h = size
+    _ffmpeg("-i", clip / "clip.mp4", "-vf", f"scale={w}:{h}", "-c:v", "libx264", "-pix_fmt", "yuv444p",
+            tmp_path / "odd.mp4")
+    r = _cli("insert-ad", tmp_path / "odd.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
+             "-o", tmp_path / "o.mp4")
+    assert r.returncode in (0, 3), r.stderr            # 3: a 1-px strip shows no marker (warned)
+    info = probe(tmp_path / "o.mp4")
+    assert (info.width, info.height, info.frames) == (w, h, 12)
+
+
+def test_rotation_metadata_is_applied_as_players_do(clip, tmp_path):  # noqa: F811
+    """A phone video stored landscape with a 90-degree display rotation: frames are processed
+    upright (as ffmpeg and players show them) and the output is upright, without the flag."""
+    from markeredit.video import probe, read_frames
+
+    _ffmpeg("-display_rotation", "90", "-i", clip / "clip.mp4", "-c", "copy", tmp_path / "phone.mp4")
+    info = probe(tmp_path / "phone.mp4")
+    frames = list(read_frames(tmp_path / "phone.mp4"))
+    assert (info.width, info.height) == (240, 320) and frames[0].shape == (320, 240, 3)
+    r = _cli("track", tmp_path / "phone.mp4", "--marker", clip / "marker.png", "-o", tmp_path / "t.json")
+    assert r.returncode in (0, 3), r.stderr
+    r = _cli("insert-ad", tmp_path / "phone.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
+             "-o", tmp_path / "o.mp4")
+    assert r.returncode in (0, 3), r.stderr
+    out = probe(tmp_path / "o.mp4")
+    assert (out.width, out.height, out.frames) == (240, 320, 12)
+
+
+def test_paths_with_spaces_and_non_ascii(clip, tmp_path):  # noqa: F811
+    import shutil
+
+    d = tmp_path / "mes vidéos ü"
+    d.mkdir()
+    shutil.copy(clip / "clip.mp4", d / "clip 1 ☃.mp4")
+    shutil.copy(clip / "marker.png", d / "affiche é.png")
+    r = _cli("insert-ad", d / "clip 1 ☃.mp4", "--marker", d / "affiche é.png", "--ad", clip / "ad.png",
+             "-o", d / "sortie ü.mp4")
+    assert r.returncode == 0, r.stderr
+    assert (d / "sortie ü.mp4").stat().st_size > 0
+
+
+def test_a_marker_larger_than_the_frame_and_an_unknown_method(clip, tmp_path):  # noqa: F811
+    import cv2
+
+    from nm_core.images import load_image, save_image
+
+    big = cv2.resize(load_image(clip / "marker.png"), (1280, 960), interpolation=cv2.INTER_CUBIC)
+    save_image(tmp_path / "big.png", big)
+    r = _cli("track", clip / "clip.mp4", "--marker", tmp_path / "big.png", "-o", tmp_path / "t.json")
+    assert r.returncode == 0, r.stderr             # found at a quarter of its size
+    r = _cli("track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", tmp_path / "u.json",
+             "--method", "magic")
+    _clean_error(r, "unknown method", "magic")
+    assert not (tmp_path / "u.json").exists()
+
+
+def test_output_in_a_missing_or_read_only_folder(clip, tmp_path):  # noqa: F811
+    import os
+
+    r = _cli("track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", tmp_path / "nope" / "t.json")
+    _clean_error(r, "nope")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        if os.access(ro, os.W_OK):
+            pytest.skip("running as a user that can write anywhere (root)")
+        r = _cli("track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", ro / "t.json")
+        _clean_error(r, "ro")
+    finally:
+        ro.chmod(0o755)
