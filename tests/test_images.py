@@ -5,7 +5,7 @@ import pytest
 from nm_core.images import ImageError, load_image
 
 
-@pytest.mark.parametrize("kind", ["gray", "rgba", "gray16", "rgb16", "palette"])
+@pytest.mark.parametrize("kind", ["gray", "rgba", "gray16", "rgb16", "palette", "cmyk"])
 def test_formats_are_converted_to_rgb8(tmp_path, kind):
     rng = np.random.default_rng(0)
     base = (rng.random((20, 30, 3)) * 255).astype(np.uint8)
@@ -18,12 +18,19 @@ def test_formats_are_converted_to_rgb8(tmp_path, kind):
         cv2.imwrite(str(p), base[..., 0].astype(np.uint16) * 257)
     elif kind == "rgb16":
         cv2.imwrite(str(p), base.astype(np.uint16) * 257)
-    else:
+    elif kind == "palette":
         from PIL import Image
 
         Image.fromarray(base).convert("P").save(p)
+    else:
+        from PIL import Image
+
+        p = tmp_path / "cmyk.jpg"
+        Image.fromarray(base).convert("CMYK").save(p, quality=98)
     img = load_image(p)
     assert img.dtype == np.uint8 and img.shape == (20, 30, 3)
+    if kind == "cmyk":  # the colours come back (not inverted, not gray)
+        assert np.abs(img.astype(int) - base).mean() < 12
     if kind in ("rgb16", "rgba"):
         np.testing.assert_array_equal(img, base[..., ::-1])
 

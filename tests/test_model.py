@@ -86,3 +86,19 @@ def test_two_process_ddp_training_on_cpu(tmp_path):
     assert [x["step"] for x in log] == list(range(1, TRAIN_PRESETS["tiny"].steps + 1))
     assert all(np.isfinite(x["loss"]) for x in log)
     load_model(tmp_path / "ddp" / "last.pt")
+
+
+def test_a_nan_loss_stops_training_with_its_step(tmp_path, monkeypatch):
+    import nm_core.train as T
+
+    real, calls = T.sequence_l1_loss, []
+
+    def poisoned(*a, **k):
+        calls.append(1)
+        loss = real(*a, **k)
+        return loss * float("nan") if len(calls) >= 2 else loss
+
+    monkeypatch.setattr(T, "sequence_l1_loss", poisoned)
+    cfg = dataclasses.replace(TRAIN_PRESETS["tiny"], p_sed=0.0)
+    with pytest.raises(FloatingPointError, match="at step 1"):
+        train(cfg, tmp_path / "nan", quiet=True)
