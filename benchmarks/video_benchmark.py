@@ -52,7 +52,7 @@ class Variant:
     extra: tuple[tuple[str, ...], ...] = ()    # further insert-ad runs, by their extra options
 
 
-VARIANTS = (Variant("planar"), Variant("lighting", lighting=True, extra=(("--relight", "off"),)),
+VARIANTS = (Variant("planar", extra=(("--grain", "on"),)), Variant("lighting", lighting=True, extra=(("--relight", "off"),)),
             Variant("bending", bending=True),
             Variant("occluded", occluders=True, extra=(("--occlusion", "off"),)),
             Variant("motion-blur", blur=True, extra=(("--motion-blur", "off"),)))
@@ -169,8 +169,14 @@ def score(out_video: Path, folder: Path, track_corners: np.ndarray | None, visib
     y = lambda im: cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY)
     p_rgb, p_y = [], []
     occ_se, occ_n = 0.0, 0
+    grain, grain_twin = [], []
+    hp = lambda im: (lambda g: g - cv2.GaussianBlur(g, (0, 0), 1.5))(y(im).astype(np.float32))
     for i, f in enumerate(read_frames(out_video)):
         m = inner(masks[i])
+        if i % 10 == 0:   # noise: robust std of the high-pass luma over the poster
+            mad = lambda v: 1.4826 * float(np.median(np.abs(v - np.median(v))))
+            grain.append(mad(hp(f)[m]))
+            grain_twin.append(mad(hp(twin[i])[m]))
         p_rgb.append(psnr(f, twin[i], m))
         p_y.append(psnr(y(f), y(twin[i]), m))
         o = inner(occ[i])
@@ -178,7 +184,8 @@ def score(out_video: Path, folder: Path, track_corners: np.ndarray | None, visib
         occ_n += int(o.sum()) * 3
     res = {"psnr_rgb": float(np.mean(p_rgb)), "psnr_luma": float(np.mean(p_y)),
            "psnr_luma_worst": float(np.min(p_y)), "fps": len(p_rgb) / seconds,
-           "psnr_occluder": 10 * np.log10(255 ** 2 / max(occ_se / occ_n, 1e-12)) if occ_n else float("nan")}
+           "psnr_occluder": 10 * np.log10(255 ** 2 / max(occ_se / occ_n, 1e-12)) if occ_n else float("nan"),
+           "noise": float(np.mean(grain)), "noise_twin": float(np.mean(grain_twin))}
     if track_corners is not None:
         err = track_corners - truth                                # (n, 4, 2)
         ok = visible
@@ -260,12 +267,13 @@ def main() -> None:
         rows.append((v.name, "per-frame SIFT+H paste", rb))
     print(f"{args.frames} frames per variant, {W}x{H}; PSNR over the poster region against the twin")
     print("| variant | method | PSNR luma | worst frame | PSNR RGB | PSNR in occluders | corner RMSE (px) "
-          "| jitter (px) | lost frames | fps insert-ad | fps track |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| jitter (px) | lost frames | noise / twin's | fps insert-ad | fps track |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, meth, r in rows:
         occ = f"{r['psnr_occluder']:.2f}" if np.isfinite(r["psnr_occluder"]) else "-"
         print(f"| {name} | {meth} | {r['psnr_luma']:.2f} | {r['psnr_luma_worst']:.2f} | {r['psnr_rgb']:.2f} | {occ} "
-              f"| {r['corner_rmse']:.3f} | {r['jitter']:.3f} | {r['lost']} | {r['fps']:.1f} | {r['track_fps']:.1f} |")
+              f"| {r['corner_rmse']:.3f} | {r['jitter']:.3f} | {r['lost']} | {r['noise']:.2f} / {r['noise_twin']:.2f} "
+              f"| {r['fps']:.1f} | {r['track_fps']:.1f} |")
     (out / "results.json").write_text(json.dumps([{"variant": a, "method": b, **c} for a, b, c in rows], indent=1))
 
 

@@ -27,6 +27,19 @@ class OcclusionConfig:
     min_area: int = 12      # covered blobs smaller than this (frame pixels) are noise
 
 
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Fill the holes of a uint8 0/1 mask ``(h, w)``: regions it encloses that do not reach
+    the border. Where an occluder happens to look like the marker under it (a hand over a
+    face), the disagreement has holes; occluders do not."""
+    n, lab = cv2.connectedComponents((mask == 0).astype(np.uint8), connectivity=4)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    hole = np.ones(n, bool)
+    hole[edge] = False
+    out = mask.copy()
+    out[hole[lab] & (mask == 0)] = 1
+    return out
+
+
 class OcclusionMatte:
     """The matte of one marker through a video; call once per frame, in order."""
 
@@ -65,7 +78,8 @@ class OcclusionMatte:
         small = np.zeros(n, bool)
         small[1:] = stats[1:, cv2.CC_STAT_AREA] < cfg.min_area
         core[small[lab]] = 0
-        core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
+        core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)
         m = np.maximum(np.where(keep, m, 0), core)
         m = (cv2.GaussianBlur(m.astype(np.float32), (0, 0), 0.8) * on).astype(np.float32)
