@@ -20,8 +20,9 @@ def _region(text: str) -> tuple[int, int, int, int]:
     return x, y, w, h
 
 
-def _common(p: argparse.ArgumentParser, default_method: str) -> None:
-    p.add_argument("--method", default=default_method, help=f"nm_core method (default {default_method})")
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--method", help="nm_core method: neural, neural-only, sift-h, orb-h "
+                   "(default: neural where its weights ship, else sift-h)")
     p.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -60,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--csv", help="also write corner pins as CSV")
     t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
     t.add_argument("--stride", type=int, default=8, help="marker pixels between saved map samples (default 8)")
-    _common(t, "sift-h")
+    _common(t)
 
     a = sub.add_parser("insert-ad", help="replace the marker by another picture in every frame",
                        epilog="example: markeredit insert-ad clip.mp4 --marker poster.png --ad ad.png -o out.mp4\n"
@@ -73,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--fit", default="stretch", choices=("stretch", "contain", "cover"),
                    help="when the aspect ratios differ: stretch (default), contain or cover")
     _video_out(a)
-    _common(a, "sift-h")
+    _common(a)
 
     g = sub.add_parser("propagate", help="carry an edit of one frame to the whole video",
                        epilog="example: markeredit propagate clip.mp4 --marker frame0_edited.png -o out.mp4")
@@ -86,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="x,y,w,h of the surface to track (default: around the edit); one per --marker")
     g.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     _video_out(g)
-    _common(g, "sift-h")
+    _common(g)
     return p
 
 
@@ -134,16 +135,17 @@ def cmd_track(a) -> int:
         info = probe(a.video)
         fps, w, h = info.fps, info.width, info.height
     _check_outputs(a, a.output, a.csv, a.maps)
-    meta = {"video": a.video, "method": a.method, "fps": fps, "size": [w, h],
+    matcher = _matcher(a)
+    meta = {"video": a.video, "method": matcher.name, "fps": fps, "size": [w, h],
             "convention": "pixel centres at integer coordinates, x right, y down; "
                           "homography maps marker pixels to frame pixels"}
     kw = dict(names=a.marker, csv=a.csv, maps=a.maps, stride=a.stride, overwrite=a.overwrite,
               inputs=tuple(a.marker))
     if photo:
         kw["inputs"] = (a.video, *a.marker)
-        r = save_track_image(image, markers, _matcher(a), a.output, meta, **kw)
+        r = save_track_image(image, markers, matcher, a.output, meta, **kw)
     else:
-        r = save_track(a.video, markers, _matcher(a), a.output, meta, progress=not a.quiet, **kw)
+        r = save_track(a.video, markers, matcher, a.output, meta, progress=not a.quiet, **kw)
     return _report(a, "marker visible in", r.visible, r.frames, a.output)
 
 

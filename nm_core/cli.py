@@ -49,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("marker")
     m.add_argument("image")
     m.add_argument("-o", "--output", required=True, help=".npz with map, confidence, homography")
-    m.add_argument("--method", default="sift-h", help=f"one of {', '.join(METHODS)}")
+    m.add_argument("--method", help=f"one of {', '.join(METHODS)} (default: neural where its "
+                   "weights ship, else sift-h)")
     m.add_argument("--viz", help="also write a picture of the result (.png)")
     m.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
     m.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
@@ -124,7 +125,7 @@ def cmd_match(a) -> int:
             save_image(tmp, visualize(marker, image, c))
     vis = float((c.confidence >= 0.5).mean())
     state = f"found, {vis:.0%} of the marker visible" if c.found else "marker not found"
-    print(f"{a.method}: {state} ({dt:.2f} s) -> {a.output}")
+    print(f"{matcher.name}: {state} ({dt:.2f} s) -> {a.output}")
     return 0 if c.found else 3
 
 

@@ -21,8 +21,15 @@ class Matcher(Protocol):
 METHODS = ("sift-h", "orb-h", "neural", "neural-only")
 
 
-def load_matcher(name: str = "sift-h", *, weights: str | None = None, device: str = "cpu") -> Matcher:
-    """Build a matcher by name.
+def default_method() -> str:
+    """``"neural"`` where the package ships MarkerNet weights, else ``"sift-h"``."""
+    from .neural import default_weights
+
+    return "neural" if default_weights().is_file() else "sift-h"
+
+
+def load_matcher(name: str | None = None, *, weights: str | None = None, device: str = "cpu") -> Matcher:
+    """Build a matcher by name (default: ``default_method()``).
 
     ``"sift-h"``, ``"orb-h"``: keypoints + MAGSAC homography (the paper's SIFT+H baseline).
     ``"neural"``: MarkerNet, warm-started from SIFT+H where that finds the marker.
@@ -31,6 +38,7 @@ def load_matcher(name: str = "sift-h", *, weights: str | None = None, device: st
     """
     from .classical import ORB_H, SIFT_H, KeypointHomographyMatcher
 
+    name = name or default_method()
     if name == "sift-h":
         return KeypointHomographyMatcher(SIFT_H, name)
     if name == "orb-h":

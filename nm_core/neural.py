@@ -7,6 +7,12 @@ residual is then composed with the start at full resolution. The start is the ca
 map (video tracking), a classical homography (``neural``), or the network's own global
 match, fitted by RANSAC (``neural-only``). Each further pass rectifies along the dense
 map of the previous one.
+
+The answer is the candidate that best explains the image: the start, each pass's dense map,
+and the homography fitted to the last one (which averages the network's per-pixel noise
+away on flat markers) are scored by how well the image, pulled back along each, matches
+the marker's fine detail (high-pass, so that lighting does not count), and the best wins.
+An exact classical start therefore stays exact; a bend or a start that is off is fixed.
 """
 from __future__ import annotations
 
@@ -20,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from .correspondence import Correspondence
-from .geometry import (apply_homography, fit_homography, inside, pixel_grid,
+from .geometry import (apply_homography, fit_homography, homography_map, inside, pixel_grid,
                        rectify, resize_map, sample, sample_replicate, scale_matrix)
 
 DEFAULT_WEIGHTS = "markernet_small.pt"
@@ -67,6 +73,18 @@ def rectify_along(image: np.ndarray, m: np.ndarray, size: tuple[int, int]) -> np
     if np.isfinite(shrink) and shrink > 1.0:
         image = cv2.GaussianBlur(image, (0, 0), 0.5 * np.sqrt(shrink ** 2 - 1))
     return sample(image, mw)
+
+
+def _detail(img: np.ndarray) -> np.ndarray:
+    """The fine detail of an RGB image: luma minus its blur (lighting and shading cancel)."""
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return g - cv2.GaussianBlur(g, (0, 0), 3)
+
+
+def alignment_error(marker: np.ndarray, image: np.ndarray, m: np.ndarray, mask: np.ndarray) -> float:
+    """Mean absolute difference of fine detail between the marker ``(hm, wm, 3)`` and the
+    image pulled back along the map ``m`` ``(hm, wm, 2)``, over ``mask`` ``(hm, wm)``."""
+    return float(np.abs(_detail(sample(image, m)) - _detail(marker))[mask].mean())
 
 
 class NeuralMatcher:
@@ -154,8 +172,19 @@ class NeuralMatcher:
             H0 = self.global_homography(marker, image)
         if H0 is None:
             return Correspondence.failed(hm, wm)
-        m = None
+        cands, m = [homography_map(H0, hm, wm)], None
         for _ in range(self.passes):
             m, conf = self.refine(marker, image, H0, m)
+            cands.append(m)
+        Hf = fit_homography(m, conf)
+        if Hf is not None:
+            cands.append(homography_map(Hf, hm, wm))
+        # Scored on the pixels every candidate puts inside the image and the network sees.
+        mask = conf >= 0.5
+        for c in cands:
+            mask &= inside(c, H, W)
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        if mask.sum() >= 64:
+            m = min(cands, key=lambda c: alignment_error(marker, image, c, mask))
         conf = (conf * inside(m, H, W)).astype(np.float32)
-        return Correspondence(m, conf, fit_homography(m, conf))
+        return Correspondence(m.astype(np.float32), conf, fit_homography(m, conf))
