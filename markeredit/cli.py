@@ -21,8 +21,10 @@ def _region(text: str) -> tuple[int, int, int, int]:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--method", help="nm_core method: neural, neural-only, sift-h, orb-h "
-                   "(default: neural where its weights ship, else sift-h)")
+    # sift-h by default on video: per frame it is as exact on flat markers and several times
+    # faster than the network (see the README's video benchmark); --method neural for bends.
+    p.add_argument("--method", default="sift-h", help="nm_core method: sift-h (default), neural, "
+                   "neural-only, orb-h")
     p.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")

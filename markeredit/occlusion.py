@@ -2,8 +2,10 @@
 
 Where the frame disagrees with the marker as it should look there (the printed marker,
 warped and relit by the frame's own light), something covers it. The disagreement is
-measured against a tolerance that grows at the marker's edges (a sub-pixel misregistration
-shows there first), turned into a soft matte, cleaned of specks, and kept stable over time
+measured outside the envelope of the marker's values within a couple of pixels (so that a
+slightly misregistered marker is not mistaken for an occluder) against a tolerance that
+grows with the marker's local contrast, turned into a soft matte, cleaned of specks, holes
+filled (an occluder that happens to look like the marker under it), and kept stable over time
 by hysteresis: a marker pixel that was covered in the last frame needs less evidence to
 stay covered, so the matte's border does not flicker, and nothing trails a moving
 occluder (there is no averaging over frames).
@@ -24,6 +26,7 @@ class OcclusionConfig:
     high: float = 2.0
     keep: float = 0.6       # ... scaled by this where the last frame was covered (hysteresis)
     cell: int = 4           # marker pixels per cell of the matte remembered between frames
+    slack: int = 0          # frame pixels of misregistration tolerated (more misses occluders)
     min_area: int = 12      # covered blobs smaller than this (frame pixels) are noise
 
 
@@ -61,10 +64,15 @@ class OcclusionMatte:
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         on = np.isfinite(p).all(-1)
+        # The frame must leave the envelope of the marker's values within a few pixels to
+        # count as covered: a misregistered marker stays inside it, an occluder does not.
+        k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
+        lo, hi = cv2.erode(expected, k), cv2.dilate(expected, k)
+        off = np.maximum(np.maximum(lo - frame, frame - hi), 0).max(-1)
         luma = expected.mean(-1)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
         tol = cfg.noise + cfg.edge * contrast
-        score = np.abs(frame - expected).max(-1) / tol
+        score = off / tol
         cells = np.floor(np.nan_to_num(p, nan=0.0) / cfg.cell).astype(np.int64)
         cy = np.clip(cells[..., 1], 0, self.grid[0] - 1)
         cx = np.clip(cells[..., 0], 0, self.grid[1] - 1)
