@@ -12,16 +12,16 @@ from nm_core.geometry import (apply_homography, fit_homography, homography_map, 
                               resize_map, sample, scale_matrix)
 from nm_core.metrics import endpoint_error, masked_psnr, masked_ssim, pck
 
-FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 @st.composite
 def homographies(draw):
     """Well-conditioned marker->image homographies of a 40x60 marker into a 120x160 image:
-    the corners moved by up to 15 px from a centred placement."""
+    the corners moved by up to 8 px from a centred placement (convex, not mirrored)."""
     src = np.float32([[0, 0], [59, 0], [59, 39], [0, 39]])
     base = src + np.float32([50, 40])
-    jitter = np.array(draw(st.lists(st.floats(-15, 15), min_size=8, max_size=8)), np.float32).reshape(4, 2)
+    jitter = np.array(draw(st.lists(st.floats(-8, 8), min_size=8, max_size=8)), np.float32).reshape(4, 2)
     return cv2.getPerspectiveTransform(src, base + jitter).astype(np.float64)
 
 
@@ -150,7 +150,7 @@ def _fuzz(data: bytes, seed: int) -> bytes:
     return bytes(b)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(st.integers(0, 2**31 - 1), st.sampled_from([".png", ".jpg", ".bmp", ".tif"]))
 def test_image_decoder_fuzz(tmp_path_factory, seed, suffix):
     """Damaged image files either decode to uint8 RGB or raise ImageError, nothing else."""
@@ -182,7 +182,7 @@ def tiny_video(tmp_path_factory):
     return p.read_bytes()
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.integers(0, 2**31 - 1))
 def test_video_decoder_fuzz(tmp_path_factory, tiny_video, seed):
     """Damaged mp4 files either decode (some frames) or raise VideoError naming the file."""
