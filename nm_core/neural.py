@@ -160,19 +160,20 @@ class NeuralMatcher:
         return m.astype(np.float32), conf
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
-        """As every matcher; ``init`` is an optional ``(Hm, Wm, 2)`` starting map (warm start).
-        Without one, the classical start is tried first when configured, then the network's
-        global match."""
+        """As every matcher; ``init`` is an optional ``(Hm, Wm, 2)`` starting map (warm start;
+        the classical answer, when configured, is then one more candidate). Without one, the
+        classical start is tried first when configured, then the network's global match."""
         hm, wm = marker.shape[:2]
         H, W = image.shape[:2]
         H0 = fit_homography(init) if init is not None else None
-        if H0 is None and self.start is not None:
-            H0 = self.start.match(marker, image).homography
+        Hc = self.start.match(marker, image).homography if self.start is not None else None
         if H0 is None:
-            H0 = self.global_homography(marker, image)
+            H0 = Hc if Hc is not None else self.global_homography(marker, image)
         if H0 is None:
             return Correspondence.failed(hm, wm)
         cands, m = [homography_map(H0, hm, wm)], None
+        if Hc is not None and H0 is not Hc:  # a warm start: the classical answer competes too
+            cands.append(homography_map(Hc, hm, wm))
         for _ in range(self.passes):
             m, conf = self.refine(marker, image, H0, m)
             cands.append(m)
