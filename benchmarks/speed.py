@@ -16,7 +16,8 @@ import imageio_ffmpeg
 import numpy as np
 
 import nm_core
-from markeredit.composite import composite, fit_ad
+from markeredit.composite import composite, fit_ad, marker_motion
+from markeredit.occlusion import OcclusionMatte
 from markeredit.tracker import MarkerTracker
 from markeredit.video import VideoWriter, read_frames
 from nm_core.synth.flyingmarkers import render
@@ -86,6 +87,7 @@ def main() -> None:
         layer = fit_ad(_skimage_photos("test")[1], 300, 400, "stretch")
         t = dict.fromkeys(("decode", "match + track", "composite", "encode"), 0.0)
         wr = VideoWriter(out / "stage.mp4", w, h, 30)
+        occ, last = OcclusionMatte(poster.shape[:2]), None
         t0 = time.perf_counter()
         for frame in read_frames(v):
             t1 = time.perf_counter()
@@ -93,7 +95,10 @@ def main() -> None:
             s = tracker.update(frame)
             t2 = time.perf_counter()
             t["match + track"] += t2 - t1
-            o = composite(frame, layer, s, marker=poster)  # relit, as insert-ad does by default
+            # as insert-ad does by default: relit, occlusion matte, motion blur
+            o = composite(frame, layer, s, marker=poster, occlusion=occ,
+                          motion=marker_motion(last, s, poster.shape[:2]))
+            last = s
             t3 = time.perf_counter()
             t["composite"] += t3 - t2
             wr.write(o)
