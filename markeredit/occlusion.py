@@ -27,7 +27,7 @@ class OcclusionConfig:
     keep: float = 0.6       # ... scaled by this where the last frame was covered (hysteresis)
     cell: int = 4           # marker pixels per cell of the matte remembered between frames
     slack: int = 0          # frame pixels of misregistration tolerated (more misses occluders)
-    min_area: int = 12      # covered blobs smaller than this (frame pixels) are noise
+    min_area: int = 40      # covered blobs smaller than this (frame pixels) are noise
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -81,7 +81,8 @@ class OcclusionMatte:
         hi = np.where(was, cfg.high * cfg.keep, cfg.high)
         m = np.clip((score - lo) / (hi - lo), 0, 1) * on
         # Specks: open the hard core, drop small blobs, then soften by a pixel.
-        core = cv2.morphologyEx((m > 0.5).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        # (opened by 5x5: thin misfits along the marker's fine lines go, occluders stay)
+        core = cv2.morphologyEx((m > 0.5).astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         small = np.zeros(n, bool)
         small[1:] = stats[1:, cv2.CC_STAT_AREA] < cfg.min_area
