@@ -82,6 +82,36 @@ def _record(state: TrackState, fps: float, marker_hw) -> FrameTrack:
                       state.homography.tolist(), marker_corners(state.homography, hm, wm).round(3).tolist())
 
 
+def _map_sample(s: TrackState, marker_hw: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """A state's dense map and confidence on the saved grid: ``(ceil(Hm/stride), ceil(Wm/stride),
+    2)`` float32 and ``(...)`` float16; NaN and 0 where the marker is not visible."""
+    from nm_core.geometry import homography_map
+
+    hm, wm = marker_hw
+    grid = (-(-hm // stride), -(-wm // stride))
+    if not s.visible:
+        return np.full((*grid, 2), np.nan, np.float32), np.zeros(grid, np.float16)
+    m = s.map if s.map is not None else homography_map(s.homography, hm, wm)
+    c = s.confidence if s.confidence is not None else np.ones((hm, wm))
+    return m[::stride, ::stride].astype(np.float32), c[::stride, ::stride].astype(np.float16)
+
+
+def _write_tracks(output, csv, meta: dict, names: list[str], markers: Sequence[np.ndarray],
+                  tracks: list[list[FrameTrack]], inputs: tuple, overwrite: bool) -> list[list[int]]:
+    """Write the track file and the optional corner pins; returns the markers' sizes (w, h)."""
+    from nm_core.outputs import atomic_output
+
+    from .track import tracks_to_csv, tracks_to_json
+
+    sizes = [[m.shape[1], m.shape[0]] for m in markers]
+    with atomic_output(output, inputs=inputs, overwrite=overwrite) as t:
+        t.write_text(tracks_to_json(meta, names, sizes, tracks))
+    if csv:
+        with atomic_output(csv, inputs=inputs, overwrite=overwrite) as t:
+            t.write_text(tracks_to_csv(tracks))
+    return sizes
+
+
 def track_states(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
                  config: TrackerConfig = TrackerConfig(), progress: bool = True) -> Iterator[list[TrackState]]:
     """Yield, for every frame of ``video``, each marker's state (one frame in memory at a time)."""
@@ -116,10 +146,7 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
     """
     import zipfile
 
-    from nm_core.geometry import homography_map
     from nm_core.outputs import atomic_output
-
-    from .track import tracks_to_csv, tracks_to_json
 
     info = probe(video)
     names = list(names or [f"marker {k}" for k in range(len(markers))])
@@ -136,23 +163,9 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
             for k, (s, marker) in enumerate(zip(states, markers)):
                 hm, wm = marker.shape[:2]
                 tracks[k].append(_record(s, info.fps, (hm, wm)))
-                if not stores or s.index >= info.frames:
-                    continue
-                mm, cm = stores[k]
-                if s.visible:
-                    m = s.map if s.map is not None else homography_map(s.homography, hm, wm)
-                    mm[s.index] = m[::stride, ::stride]
-                    cm[s.index] = (s.confidence[::stride, ::stride] if s.confidence is not None
-                                   else np.ones(grids[k]))
-                else:
-                    mm[s.index] = np.full((*grids[k], 2), np.nan)
-                    cm[s.index] = np.zeros(grids[k])
-        sizes = [[m.shape[1], m.shape[0]] for m in markers]
-        with atomic_output(output, inputs=ins, overwrite=overwrite) as t:
-            t.write_text(tracks_to_json(meta, names, sizes, tracks))
-        if csv:
-            with atomic_output(csv, inputs=ins, overwrite=overwrite) as t:
-                t.write_text(tracks_to_csv(tracks))
+                if stores and s.index < info.frames:
+                    stores[k][0][s.index], stores[k][1][s.index] = _map_sample(s, (hm, wm), stride)
+        sizes = _write_tracks(output, csv, meta, names, markers, tracks, ins, overwrite)
         if maps:
             with atomic_output(maps, inputs=ins, overwrite=overwrite) as t, zipfile.ZipFile(t, "w") as z:
                 for k, (mm, cm) in enumerate(stores):
@@ -171,33 +184,17 @@ def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher, 
                      maps: str | os.PathLike | None = None, stride: int = 8, overwrite: bool = False,
                      inputs: tuple = ()) -> RunSummary:
     """track on one photo: the same files as ``save_track``, with one frame."""
-    from nm_core.geometry import homography_map
     from nm_core.outputs import atomic_output
-
-    from .track import tracks_to_csv, tracks_to_json
 
     names = list(names or [f"marker {k}" for k in range(len(markers))])
     states = [MarkerTracker(matcher, m, 1.0).update(image) for m in markers]
     tracks = [[_record(s, 1.0, m.shape[:2])] for s, m in zip(states, markers)]
-    sizes = [[m.shape[1], m.shape[0]] for m in markers]
-    with atomic_output(output, inputs=inputs, overwrite=overwrite) as t:
-        t.write_text(tracks_to_json(meta, names, sizes, tracks))
-    if csv:
-        with atomic_output(csv, inputs=inputs, overwrite=overwrite) as t:
-            t.write_text(tracks_to_csv(tracks))
+    sizes = _write_tracks(output, csv, meta, names, markers, tracks, inputs, overwrite)
     if maps:
         arrays = {"stride": np.array(stride)}
         for k, (s, m) in enumerate(zip(states, markers)):
-            hm, wm = m.shape[:2]
-            gh, gw = -(-hm // stride), -(-wm // stride)
-            if s.visible:
-                full = s.map if s.map is not None else homography_map(s.homography, hm, wm)
-                conf = s.confidence if s.confidence is not None else np.ones((hm, wm))
-                arrays[f"maps_{k}"] = full[None, ::stride, ::stride].astype(np.float32)
-                arrays[f"confidence_{k}"] = conf[None, ::stride, ::stride].astype(np.float16)
-            else:
-                arrays[f"maps_{k}"] = np.full((1, gh, gw, 2), np.nan, np.float32)
-                arrays[f"confidence_{k}"] = np.zeros((1, gh, gw), np.float16)
+            grid, conf = _map_sample(s, m.shape[:2], stride)
+            arrays[f"maps_{k}"], arrays[f"confidence_{k}"] = grid[None], conf[None]
             arrays[f"marker_size_{k}"] = np.array(sizes[k])
         with atomic_output(maps, inputs=inputs, overwrite=overwrite) as t, open(t, "wb") as f:
             np.savez(f, **arrays)
