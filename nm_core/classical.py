@@ -21,6 +21,7 @@ class KeypointConfig:
     ransac_thresh: float = 3.0      # MAGSAC inlier threshold, pixels
     min_matches: int = 4            # below this the matcher gives up
     min_inliers: int = 8            # a homography from fewer inliers is nearly always wrong
+    max_pixels: int = 8_500_000     # larger pictures (beyond 4K UHD) are detected on a reduced copy
 
 
 SIFT_H = KeypointConfig(detector="sift")
@@ -47,11 +48,26 @@ class KeypointHomographyMatcher:
             raise ValueError(f"unknown detector {config.detector!r}")
         self._cache_key, self._cache = None, None
 
+    def _features(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Keypoint positions ``(n, 2)`` in ``img``'s pixels and their descriptors. Pictures over
+        ``max_pixels`` are detected on an area-averaged copy (an 8K frame would cost SIFT
+        gigabytes and a minute) and the positions scaled back."""
+        g = _gray(img)
+        s = min(1.0, float(np.sqrt(self.config.max_pixels / g.size)))
+        if s < 1.0:
+            g = cv2.resize(g, (max(1, round(g.shape[1] * s)), max(1, round(g.shape[0] * s))),
+                           interpolation=cv2.INTER_AREA)
+        kps, desc = self._det.detectAndCompute(g, None)
+        pts = np.float64([k.pt for k in kps]).reshape(-1, 2)
+        if s < 1.0:
+            pts = (pts + 0.5) * np.array([img.shape[1] / g.shape[1], img.shape[0] / g.shape[0]]) - 0.5
+        return pts, desc
+
     def _marker_features(self, marker: np.ndarray):
         """Keypoints of the marker, cached: a video matches the same marker in every frame."""
         key = hashlib.blake2b(np.ascontiguousarray(marker).data, digest_size=16).digest() + bytes(str(marker.shape), "ascii")
         if self._cache_key != key:
-            self._cache = self._det.detectAndCompute(_gray(marker), None)
+            self._cache = self._features(marker)
             self._cache_key = key
         return self._cache
 
@@ -59,15 +75,15 @@ class KeypointHomographyMatcher:
         """Marker->image homography ``(3, 3)``, or None when matching fails."""
         c = self.config
         k1, d1 = self._marker_features(marker)
-        k2, d2 = self._det.detectAndCompute(_gray(image), None)
+        k2, d2 = self._features(image)
         if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
             return None
         pairs = cv2.BFMatcher(self._norm).knnMatch(d1, d2, k=2)
         good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < c.ratio * p[1].distance]
         if len(good) < c.min_matches:
             return None
-        src = np.float64([k1[g.queryIdx].pt for g in good])
-        dst = np.float64([k2[g.trainIdx].pt for g in good])
+        src = k1[[g.queryIdx for g in good]]
+        dst = k2[[g.trainIdx for g in good]]
         H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, c.ransac_thresh,
                                      maxIters=10000, confidence=0.999)
         if H is None or mask is None or int(mask.sum()) < c.min_inliers:
