@@ -84,3 +84,10 @@ def test_shipped_weights_find_a_planar_marker():
     p = make_pair(ImagePool("builtin:test"), cfg, 11, 0)
     c = nm_core.load_matcher("neural").match(p.marker, p.image)
     assert pck(endpoint_error(c.map, p.map), p.valid, 3) > 0.9
+
+
+@pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
+def test_the_shipped_weights_are_the_default():
+    from nm_core.matchers import default_method
+
+    assert default_method() == "neural" and nm_core.load_matcher().name == "neural"
