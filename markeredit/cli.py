@@ -168,7 +168,7 @@ def cmd_insert_ad(a) -> int:
 
         photo = load_image(a.video)
         _check_outputs(a, a.output, a.debug)
-        out, states, view = insert_ad_image(photo, markers, ads, _matcher(a), **opts)
+        out, states, view = insert_ad_image(photo, markers, ads, _matcher(a), debug=bool(a.debug), **opts)
         ins = (a.video, *a.marker, *a.ad)
         with atomic_output(a.output, inputs=ins, overwrite=a.overwrite) as t:
             save_image(t, out)

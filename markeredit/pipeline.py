@@ -251,18 +251,20 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
 
 def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray], matcher,
                     fit: str = "stretch", planar: bool = False, relight: bool = True,
-                    occlusion: bool = True, grain: bool = False) -> tuple[np.ndarray, list[TrackState], np.ndarray]:
+                    occlusion: bool = True, grain: bool = False,
+                    debug: bool = False) -> tuple[np.ndarray, list[TrackState], np.ndarray | None]:
     """insert-ad on one photo: ``(the photo with the ads, each marker's state in it, the
-    debug view)``."""
+    debug view or None unless ``debug``)``."""
     if len(markers) != len(ads) or not markers:
         raise ValueError(f"give one ad per marker ({len(markers)} markers, {len(ads)} ads)")
-    out, view, states = image, image, []
+    out, view, states = image, image if debug else None, []
     for marker, ad in zip(markers, ads):
         s = MarkerTracker(matcher, marker, 1.0).update(image)
         occ = OcclusionMatte(marker.shape[:2]) if occlusion else None
         out = composite(out, fit_ad(ad, *marker.shape[:2], fit), s, planar, marker=marker,
                         relight=relight, occlusion=occ, grain=grain)
-        view = debug_frame(view, s, marker.shape[:2], planar, occ, row=len(states))
+        if debug:
+            view = debug_frame(view, s, marker.shape[:2], planar, occ, row=len(states))
         states.append(s)
     return out, states, view
 

@@ -145,9 +145,10 @@ class NeuralMatcher:
         size = self.model.cfg.work_size
         h, w = size
         hm, wm = marker.shape[:2]
-        mk, rect, _ = refinement_inputs(marker, image, H0, size)
-        if prev is not None:
-            rect = rectify_along(image, prev, size)
+        if prev is None:
+            mk, rect, _ = refinement_inputs(marker, image, H0, size)
+        else:
+            mk, rect = resize_image(marker, size), rectify_along(image, prev, size)
         ident = torch.from_numpy(pixel_grid(h, w, np.float32)).permute(2, 0, 1)[None].to(self.device)
         out = self.model(to_tensor(mk, self.device), to_tensor(rect, self.device), ident, self.iters)
         delta = (out.maps[-1] - ident)[0].permute(1, 2, 0).cpu().numpy()

@@ -199,6 +199,20 @@ def test_insert_ad_on_a_photo_writes_a_photo(clip, tmp_path):
     assert masked_psnr(y(out), y(twin), inner) > 30
 
 
+def insert_on_and_off(clip, photo, tmp_path, option: str) -> dict:
+    """insert-ad of the clip's ad on a photo with ``option on`` and ``off``: the two results."""
+    from nm_core.images import load_image
+
+    outs = {}
+    for mode in ("on", "off"):
+        out = tmp_path / f"{mode}.png"
+        r = run_cli("markeredit", "insert-ad", photo, "--marker", clip / "marker.png",
+                    "--ad", clip / "ad.png", "-o", out, option, mode, "--quiet")
+        assert r.returncode == 0, r.stderr
+        outs[mode] = load_image(out)
+    return outs
+
+
 def test_the_ad_takes_the_light_on_the_marker(clip, tmp_path):
     from nm_core.images import load_image
     from nm_core.metrics import masked_psnr
@@ -209,13 +223,8 @@ def test_the_ad_takes_the_light_on_the_marker(clip, tmp_path):
     twin = dim(render(load_image(clip / "ad.png"), BG, 2))
     inner = cv2.erode(cv2.warpPerspective(np.ones((240, 320), np.uint8), shifted(2), (320, 240)),
                       np.ones((9, 9), np.uint8)).astype(bool)
-    scores = {}
-    for mode in ("on", "off"):
-        out = tmp_path / f"{mode}.png"
-        r = run_cli("markeredit", "insert-ad", tmp_path / "dark.png", "--marker", clip / "marker.png",
-                    "--ad", clip / "ad.png", "-o", out, "--relight", mode, "--quiet")
-        assert r.returncode == 0, r.stderr
-        scores[mode] = masked_psnr(load_image(out), twin, inner)
+    outs = insert_on_and_off(clip, tmp_path / "dark.png", tmp_path, "--relight")
+    scores = {mode: masked_psnr(o, twin, inner) for mode, o in outs.items()}
     assert scores["on"] > 30 and scores["off"] < 20, scores
 
 
@@ -331,13 +340,7 @@ def test_an_occluder_stays_in_front_of_the_ad(clip, tmp_path):
     ring = (cv2.dilate(occluder, np.ones((25, 25), np.uint8)) - cv2.dilate(occluder, np.ones((9, 9), np.uint8))).astype(bool)
     ad = load_image(clip / "ad.png")
     twin = render(ad, BG, 3)
-    err = {}
-    for mode in ("on", "off"):
-        out = tmp_path / f"{mode}.png"
-        r = run_cli("markeredit", "insert-ad", tmp_path / "photo.png", "--marker", clip / "marker.png",
-                    "--ad", clip / "ad.png", "-o", out, "--occlusion", mode, "--quiet")
-        assert r.returncode == 0, r.stderr
-        o = load_image(out).astype(float)
-        err[mode] = (np.abs(o - frame)[inside].mean(), np.abs(o - twin)[ring].mean())
+    err = {mode: (np.abs(o.astype(float) - frame)[inside].mean(), np.abs(o.astype(float) - twin)[ring].mean())
+           for mode, o in insert_on_and_off(clip, tmp_path / "photo.png", tmp_path, "--occlusion").items()}
     assert err["on"][0] < 5 and err["off"][0] > 30, err       # the occluder kept, or painted over
     assert err["on"][1] < 6, err                               # the ad still shows around it
