@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "or a MegaDepth root (scene_info/); default: synthetic posed scenes")
     t.add_argument("--seed", type=int, help="override the preset's seed")
     t.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    t.add_argument("--init", help="fine-tune: start from these weights (a checkpoint of the same "
+                   "preset, e.g. RUN_DIR/best.pt) with a fresh schedule")
     t.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after N steps of this run")
     t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
     t.add_argument("--threads", type=int, help="torch CPU threads")
@@ -192,7 +194,8 @@ def cmd_train(a) -> int:
     if a.preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown preset {a.preset!r}; choose from {', '.join(TRAIN_PRESETS)}")
     over = {k: v for k, v in (("steps", a.steps), ("batch", a.batch), ("images", a.images),
-                              ("seed", a.seed), ("threads", a.threads), ("sfm", a.sfm))
+                              ("seed", a.seed), ("threads", a.threads), ("sfm", a.sfm),
+                              ("init", a.init))
             if v is not None}
     cfg = replace(TRAIN_PRESETS[a.preset], **over)
     if cfg.images != "builtin:train":

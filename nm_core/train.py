@@ -55,6 +55,7 @@ class TrainConfig:
     photometric: tuple[tuple[str, float], ...] = (("none", 0.2), ("default", 0.5), ("harsh", 0.3))
     images: str = "builtin:train"
     seed: int = 0
+    init: str | None = None          # start from these weights (fine-tuning) with a fresh schedule
     val_every: int = 250
     val_pairs: int = 48
     ckpt_every: int = 100
@@ -360,6 +361,11 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
         step, best = ck["step"], json.loads(ck["best"])
         log = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines() if l.strip()]
         log = [r for r in log if r["step"] <= step]
+    elif cfg.init:
+        m, ck = load_model(cfg.init, map_location=device)
+        if ck["model_config"] != config_to_dict(cfg.model):
+            raise ValueError(f"{cfg.init}: was trained with another model config than this preset's")
+        model.load_state_dict(m.state_dict())
     # The schedule is a pure function of (step, steps): replaying it makes a resumed run
     # identical to an uninterrupted one, and a longer --steps re-plans the remaining cycle.
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(cfg.steps, 1),

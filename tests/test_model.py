@@ -102,3 +102,19 @@ def test_a_nan_loss_stops_training_with_its_step(tmp_path, monkeypatch):
     cfg = dataclasses.replace(TRAIN_PRESETS["tiny"], p_sed=0.0)
     with pytest.raises(FloatingPointError, match="at step 1"):
         train(cfg, tmp_path / "nan", quiet=True)
+
+
+def test_fine_tuning_starts_from_the_given_weights(tmp_path):
+    cfg = TRAIN_PRESETS["tiny"]
+    train(cfg, tmp_path / "base", quiet=True)
+    # lr 0: the fine-tuned run must end exactly where it started, i.e. at the init weights
+    train(dataclasses.replace(cfg, init=str(tmp_path / "base" / "last.pt"), lr=0.0, steps=2),
+          tmp_path / "tuned", quiet=True)
+    a = torch.load(tmp_path / "base" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "tuned" / "last.pt", weights_only=True)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    other = dataclasses.replace(cfg, model=dataclasses.replace(TINY_MODEL, hidden_dim=24),
+                                init=str(tmp_path / "base" / "last.pt"))
+    with pytest.raises(ValueError, match="another model config"):
+        train(other, tmp_path / "bad", quiet=True)
