@@ -118,6 +118,76 @@ def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, 
     return np.clip(gain, 0.02, 4.0)
 
 
+TONE_BINS = 16
+
+
+def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """The camera's tone response: per channel, the frame's mean value for each level of the
+    marker as printed, ``(3, 256)`` lookup tables, non-decreasing. A gain alone cannot say
+    that a camera lifts the dark inks of a print more than its white paper (or that the
+    marker is a grey scan of a coloured object); a curve can. Levels the marker does not show
+    are interpolated between the measured ones and continued proportionally beyond them."""
+    levels = np.arange(256, dtype=np.float32)
+    lut = np.empty((3, 256), np.float32)
+    for c in range(3):
+        m, f = marker_roi[..., c][covered], frame_roi[..., c][covered]
+        b = np.clip((m * (TONE_BINS / 256.0)).astype(np.int64), 0, TONE_BINS - 1)
+        n = np.bincount(b, minlength=TONE_BINS)
+        ok = n >= max(20, m.size // 2000)
+        if ok.sum() < 2:
+            lut[c] = levels * ((f.sum() + 1.0) / (m.sum() + 1.0))
+            continue
+        x = (np.bincount(b, m, TONE_BINS)[ok] / n[ok]).astype(np.float32)
+        y = np.maximum.accumulate(np.bincount(b, f, TONE_BINS)[ok] / n[ok]).astype(np.float32)
+        lut[c] = np.interp(levels, x, y)
+        lo, hi = levels < x[0], levels > x[-1]
+        lut[c][lo] = levels[lo] * (y[0] / max(x[0], 1.0))
+        lut[c][hi] = levels[hi] * (y[-1] / max(x[-1], 1.0))
+    return lut
+
+
+def apply_tone(img: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """``img`` ``(h, w, 3)`` float through the per-channel ``(3, 256)`` tone curves, with
+    linear interpolation between levels."""
+    x = np.clip(img, 0, 255)
+    i = np.minimum(x.astype(np.int64), 254)
+    t = x - i
+    out = np.empty_like(img, dtype=np.float32)
+    for c in range(3):
+        out[..., c] = lut[c][i[..., c]] * (1 - t[..., c]) + lut[c][i[..., c] + 1] * t[..., c]
+    return out
+
+
+@dataclass(frozen=True)
+class Light:
+    """The light the frame shows on the marker: ``frame ~ gain * tone(marker)``, with the
+    smooth ``gain`` ``(h, w, 3)`` (shading, colour cast) and the global per-channel ``tone``
+    curves ``(3, 256)`` (the camera's response)."""
+
+    gain: np.ndarray
+    tone: np.ndarray
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        """``img`` ``(h, w, 3)`` as it would look under this light."""
+        return self.gain * apply_tone(img, self.tone)
+
+
+def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
+                   sigma: float, rounds: int = 2) -> Light:
+    """Fit ``Light`` on the ``covered`` pixels by alternating the tone curve (given the gain)
+    and the smooth gain (given the tone), starting from no shading."""
+    gain = np.ones_like(frame_roi, dtype=np.float32)
+    # The curve is read where the marker is locally flat: there blur and a slight
+    # misregistration leave the frame's value alone (elsewhere they flatten the curve).
+    k = np.ones((7, 7), np.uint8)
+    flat = covered & ((cv2.dilate(marker_roi, k) - cv2.erode(marker_roi, k)).max(-1) < 16)
+    flat = flat if flat.sum() >= 200 else covered
+    for _ in range(rounds):
+        tone = tone_curve(frame_roi / np.maximum(gain, 1e-3), marker_roi, flat)
+        gain = shading(frame_roi, apply_tone(marker_roi, tone), covered, sigma)
+    return Light(gain, tone)
+
+
 def blur_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
                 motion: tuple[float, float]) -> float:
     """How much motion blur the frame shows on the marker: the length (frame pixels) along
@@ -201,13 +271,13 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         covered = (a > 0.99) & np.isfinite(p).all(-1)
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
-            gain = shading(roi, seen, covered, sigma)
+            light = estimate_light(roi, seen, covered, sigma)
             # Light measured on what is plainly the marker (then the matte against it).
-            rough = np.abs(roi - seen * gain).max(-1) > PLAINLY_NOT_MARKER
+            rough = np.abs(roi - light(seen)).max(-1) > PLAINLY_NOT_MARKER
             clean = covered & ~rough
             if clean.any():
-                gain = shading(roi, seen, clean, sigma)
-            expected = seen * gain
+                light = estimate_light(roi, seen, clean, sigma)
+            expected = light(seen)
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
                 if L > 0:
@@ -216,12 +286,17 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     # premultiplied, so the outline blurs without dark fringes
                     ab = motion_blur(a, L, angle)
                     col = motion_blur(col * a[..., None], L, angle) / np.maximum(ab, 1e-4)[..., None]
-                    gain = motion_blur(gain, L, angle)
+                    light = Light(motion_blur(light.gain, L, angle), light.tone)
                     a = ab
             if occlusion is not None:
-                matte = occlusion((x0, y0, x1, y1), roi, expected, p)
+                if marker.ndim == 2 or np.ptp(seen[covered], axis=-1).max() == 0:
+                    # a grey marker says nothing of colour: judge cover by luma alone
+                    matte = occlusion((x0, y0, x1, y1), np.repeat(roi.mean(-1, keepdims=True), 3, -1),
+                                      np.repeat(expected.mean(-1, keepdims=True), 3, -1), p)
+                else:
+                    matte = occlusion((x0, y0, x1, y1), roi, expected, p)
             if relight:
-                col = col * gain
+                col = light(col)
             if grain:
                 r = (roi - expected).mean(-1)
                 hp = (r - cv2.GaussianBlur(r, (0, 0), 1.5))[clean]
