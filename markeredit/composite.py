@@ -105,15 +105,27 @@ def prefilter(img: np.ndarray, scale: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma) if sigma >= 0.05 else img
 
 
+def smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of ``x`` ``(h, w[, c])`` float32 over ``sigma`` pixels, edges replicated;
+    wide blurs run on an area-averaged copy (the result is smooth anyway), so their cost does
+    not grow with the picture (an 8K frame's poster)."""
+    f = int(sigma // 4)
+    if f < 2:
+        return cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    h, w = x.shape[:2]
+    small = cv2.resize(x, (max(1, -(-w // f)), max(1, -(-h // f))), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma / f, borderType=cv2.BORDER_REPLICATE)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR).reshape(x.shape)
+
+
 def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float) -> np.ndarray:
     """The light on the marker: the smooth per-channel ratio of the frame to the marker as
     printed, ``(h, w, 3)``. Normalised convolution over the covered pixels keeps the
     background out; the ratio is blurred over ``sigma`` pixels so that texture cancels and
     only shading and colour cast remain."""
     w = covered.astype(np.float32)[..., None]
-    blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    num = blur(frame_roi * w)
-    den = blur(marker_roi * w)
+    num = smooth(frame_roi * w, sigma)
+    den = smooth(marker_roi * w, sigma)
     gain = (num + 1.0) / (den + 1.0)
     return np.clip(gain, 0.02, 4.0)
 
@@ -137,8 +149,13 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
         if ok.sum() < 2:
             lut[c] = levels * ((f.sum() + 1.0) / (m.sum() + 1.0))
             continue
-        x = (np.bincount(b, m, TONE_BINS)[ok] / n[ok]).astype(np.float32)
-        y = np.maximum.accumulate(np.bincount(b, f, TONE_BINS)[ok] / n[ok]).astype(np.float32)
+        # medians: an occluder or a highlight over part of the marker does not bend the curve
+        order = np.argsort(b, kind="stable")
+        bounds = np.concatenate([[0], np.cumsum(n)])
+        fs, mo = f[order], m[order]
+        x = np.float32([np.median(mo[bounds[i]:bounds[i + 1]]) for i in np.flatnonzero(ok)])
+        y = np.maximum.accumulate(np.float32([np.median(fs[bounds[i]:bounds[i + 1]])
+                                              for i in np.flatnonzero(ok)]))
         lut[c] = np.interp(levels, x, y)
         lo, hi = levels < x[0], levels > x[-1]
         lut[c][lo] = levels[lo] * (y[0] / max(x[0], 1.0))

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from nm_core.geometry import apply_homography
+from nm_core.geometry import apply_homography, homography_map
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,20 @@ def marker_corners(H: np.ndarray, hm: int, wm: int) -> np.ndarray:
     """The four outer corners ``(4, 2)`` of an ``hm x wm`` marker (pixel edges) through ``H``."""
     c = np.float64([[0, 0], [wm, 0], [wm, hm], [0, hm]]) - 0.5
     return apply_homography(H, c)
+
+
+def map_corners(m: np.ndarray, H: np.ndarray) -> np.ndarray | None:
+    """The four outer corners ``(4, 2)`` of the surface a dense map ``(hm, wm, 2)`` describes:
+    the best-fit homography ``H``'s corners moved by the map's mean departure from ``H`` over a
+    small patch at each corner (robust to the map's per-pixel noise), or None where the map
+    does not reach a corner. On a bent marker these are where its corners really are, which a
+    best-fit homography's are not."""
+    hm, wm = m.shape[:2]
+    k = max(2, min(hm, wm) // 40)
+    d = m - homography_map(H, hm, wm)
+    patches = (d[:k, :k], d[:k, -k:], d[-k:, -k:], d[-k:, :k])
+    off = np.stack([p.reshape(-1, 2).mean(0) for p in patches])
+    return marker_corners(H, hm, wm) + off if np.isfinite(off).all() else None
 
 
 def tracks_to_json(meta: dict, names: list[str], sizes: list[list[int]],

@@ -160,6 +160,8 @@ def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
 
 
 def _accepts_init(matcher) -> bool:
+    if hasattr(matcher, "accepts_init"):
+        return bool(matcher.accepts_init)
     try:
         return "init" in inspect.signature(matcher.match).parameters
     except (TypeError, ValueError):

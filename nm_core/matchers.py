@@ -18,7 +18,7 @@ class Matcher(Protocol):
         ...
 
 
-METHODS = ("sift-h", "orb-h", "neural", "neural-only")
+METHODS = ("sift-h", "orb-h", "neural", "neural-only", "sift-h+flow", "neural+flow")
 
 
 def default_method() -> str:
@@ -34,11 +34,16 @@ def load_matcher(name: str | None = None, *, weights: str | None = None, device:
     ``"sift-h"``, ``"orb-h"``: keypoints + MAGSAC homography (the paper's SIFT+H baseline).
     ``"neural"``: MarkerNet, warm-started from SIFT+H where that finds the marker.
     ``"neural-only"``: MarkerNet alone, no classical start.
+    ``"<method>+flow"``: that method's answer polished by optical flow (``polish.py``).
     weights: a MarkerNet checkpoint (default: the weights shipped in the package).
     """
     from .classical import ORB_H, SIFT_H, KeypointHomographyMatcher
 
     name = name or default_method()
+    if name.endswith("+flow") and name[:-5] in METHODS:
+        from .polish import PolishedMatcher
+
+        return PolishedMatcher(load_matcher(name[:-5], weights=weights, device=device))
     if name == "sift-h":
         return KeypointHomographyMatcher(SIFT_H, name)
     if name == "orb-h":

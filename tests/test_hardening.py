@@ -49,9 +49,9 @@ def _ffmpeg(*args):
     subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *map(str, args)], check=True)
 
 
-def _cli(*args):
+def _cli(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "markeredit", *map(str, args), "--quiet"],
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=timeout)
 
 
 def _clean_error(r, *words):
@@ -158,3 +158,39 @@ def test_output_in_a_missing_or_read_only_folder(clip, tmp_path):  # noqa: F811
         _clean_error(r, "ro")
     finally:
         ro.chmod(0o755)
+
+
+@pytest.mark.slow
+def test_an_8k_photo_and_video_work(tmp_path):
+    """7680x4320: keypoints on a reduced copy, the insert and the track at full resolution."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from nm_core.images import load_image, save_image
+    from nm_core.synth.posters import make_poster
+
+    W, H = 7680, 4320
+    marker = make_poster(np.random.default_rng(2), 960, 1280)
+    Hm = np.array([[2.0, 0.1, 2200.0], [-0.05, 2.0, 1100.0], [0, 0, 1.0]])
+    bg = cv2.resize(make_poster(np.random.default_rng(3), 270, 480), (W, H), interpolation=cv2.INTER_LINEAR)
+    photo = cv2.warpPerspective(marker, Hm, (W, H), dst=bg.copy(), borderMode=cv2.BORDER_TRANSPARENT)
+    save_image(tmp_path / "photo.png", photo)
+    save_image(tmp_path / "marker.png", marker)
+    save_image(tmp_path / "ad.png", make_poster(np.random.default_rng(4), 960, 1280))
+    r = _cli("insert-ad", tmp_path / "photo.png", "--marker", tmp_path / "marker.png", "--ad", tmp_path / "ad.png",
+             "-o", tmp_path / "out.png", timeout=1500)
+    assert r.returncode == 0, r.stderr
+    assert load_image(tmp_path / "out.png").shape == (H, W, 3)
+    _ffmpeg("-loop", "1", "-i", tmp_path / "photo.png", "-frames:v", 2, "-c:v", "libx264", "-crf", 12,
+            "-pix_fmt", "yuv420p", tmp_path / "clip.mp4")
+    r = _cli("track", tmp_path / "clip.mp4", "--marker", tmp_path / "marker.png", "-o", tmp_path / "t.json", timeout=1500)
+    assert r.returncode == 0, r.stderr
+    frames = json.loads((tmp_path / "t.json").read_text())["tracks"][0]["frames"]
+    from markeredit.track import marker_corners
+
+    truth = marker_corners(Hm, 960, 1280)
+    assert len(frames) == 2 and all(f["visible"] for f in frames)
+    for f in frames:
+        assert np.abs(np.array(f["corners"]) - truth).max() < 3.0

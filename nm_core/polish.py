@@ -1,0 +1,109 @@
+"""Dense polish: a classical refinement of any map by optical flow on the rectified marker.
+
+The image is pulled back onto the marker along the map; DIS optical flow (OpenCV) between the
+marker's fine detail and the pulled-back image's gives what misalignment is left (a bend that a
+homography cannot follow, a pixel of drift). The flow is smoothed by normalised convolution
+weighted by texture and by how well it explains the image (flow is only trustworthy where
+there is detail, and not under an occluder), and composed with the map. The polish is kept only
+where it aligns the fine detail clearly better, so an exact homography on a flat poster is not
+traded for flow noise.
+"""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .correspondence import Correspondence
+from .geometry import inside, pixel_grid, resize_map, sample, sample_replicate
+
+
+@dataclass(frozen=True)
+class PolishConfig:
+    passes: int = 2          # flow passes, each on the image pulled back along the last
+    max_side: int = 320      # longer side of the working grid the flow is computed on
+    smooth: float = 0.03     # smoothing of the residual, as a share of the working diagonal
+    accept: float = 0.9      # kept only if the alignment error falls below this share of before
+
+
+def _detail(img: np.ndarray) -> np.ndarray:
+    """Contrast-normalised fine detail of an RGB image ``(h, w, 3)`` -> ``(h, w)`` float32: luma
+    minus its blur, divided by its local amplitude, so a dim or low-contrast frame of the marker
+    looks like the marker."""
+    g = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    d = g - cv2.GaussianBlur(g, (0, 0), 3)
+    return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0)
+
+
+def _to8(d: np.ndarray) -> np.ndarray:
+    return np.clip(d * 40 + 128, 0, 255).astype(np.uint8)
+
+
+def alignment_error(marker_detail: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray) -> float:
+    """Mean absolute difference of normalised detail between the marker and the image pulled
+    back along ``m`` ``(h, w, 2)``, over ``valid`` ``(h, w)``."""
+    return float(np.abs(_detail(sample(image, m)) - marker_detail)[valid].mean())
+
+
+def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray,
+               config: PolishConfig = PolishConfig()) -> np.ndarray:
+    """The map ``m`` ``(Hm, Wm, 2)`` (marker -> image pixels) polished by optical flow over the
+    marker pixels ``valid`` ``(Hm, Wm)``; ``m`` itself where the polish does not help."""
+    hm, wm = marker.shape[:2]
+    s = min(1.0, config.max_side / max(hm, wm))
+    h, w = max(8, round(hm * s)), max(8, round(wm * s))
+    mk = cv2.resize(marker, (w, h), interpolation=cv2.INTER_AREA) if s < 1 else marker
+    ref = _detail(mk)
+    ms = resize_map(m, h, w)
+    ok = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    ok &= inside(ms, *image.shape[:2])
+    if ok.sum() < 64:
+        return m
+    before = alignment_error(ref, image, ms, ok)
+    texture = cv2.GaussianBlur(np.abs(cv2.Laplacian(cv2.GaussianBlur(ref, (0, 0), 1), cv2.CV_32F)), (0, 0), 2)
+    sigma = config.smooth * float(np.hypot(h, w))
+    blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    grid = pixel_grid(h, w).astype(np.float32)
+    cur = ms
+    for _ in range(config.passes):
+        pulled = _detail(sample(image, cur))
+        flow = dis.calc(_to8(ref), _to8(pulled), None)        # ref(x) ~ pulled(x + flow(x))
+        q = grid + flow
+        fit = np.abs(sample_replicate(pulled[..., None], q)[..., 0] - ref)
+        wgt = texture * np.exp(-((fit / 0.5) ** 2)) * ok + 1e-6
+        step = sample_replicate(cur, q) - cur
+        step = blur(step * wgt[..., None]) / blur(wgt)[..., None]
+        cur = cur + step
+    if not alignment_error(ref, image, cur, ok) < config.accept * before:
+        return m
+    # compose the smooth residual at full resolution: upsampling the residual (not the map)
+    # keeps the border exact
+    return (m + resize_map(cur - ms, hm, wm)).astype(np.float32)
+
+
+class PolishedMatcher:
+    """Any matcher followed by the dense polish (method names ``"<base>+flow"``)."""
+
+    def __init__(self, base, config: PolishConfig = PolishConfig()):
+        self.base, self.config = base, config
+        self.name = f"{base.name}+flow"
+        try:
+            self.accepts_init = "init" in inspect.signature(base.match).parameters
+        except (TypeError, ValueError):
+            self.accepts_init = False
+
+    def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
+        c = self.base.match(marker, image, init=init) if init is not None and self.accepts_init \
+            else self.base.match(marker, image)
+        if c.homography is None:
+            return c
+        valid = (c.confidence >= 0.5) & np.isfinite(c.map).all(-1)
+        start = np.nan_to_num(c.map, nan=-1e4)
+        m = polish_map(marker, image, start, valid, self.config)
+        if m is start:
+            return c
+        return Correspondence(np.where(np.isfinite(c.map), m, np.nan).astype(np.float32),
+                              c.confidence, c.homography)

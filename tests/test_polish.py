@@ -1,0 +1,57 @@
+"""The optical-flow polish: follows a bend a homography cannot, leaves an exact fit alone."""
+import numpy as np
+
+from nm_core import load_matcher
+from nm_core.geometry import homography_map, pixel_grid, warp_marker
+from nm_core.polish import PolishConfig, polish_map
+from nm_core.synth.posters import make_poster
+
+HM, WM = 240, 320
+H = np.array([[1.1, 0.05, 60.0], [-0.03, 1.05, 40.0], [2e-5, 1e-5, 1.0]])
+
+
+def _scene(bend: float):
+    marker = make_poster(np.random.default_rng(7), HM, WM)
+    g = pixel_grid(HM, WM)
+    m = homography_map(H, HM, WM).astype(np.float64)
+    # a bulge: the poster's middle pushed sideways and down, its border nearly still
+    bump = np.sin(np.pi * g[..., 0] / (WM - 1)) * np.sin(np.pi * g[..., 1] / (HM - 1))
+    m = (m + bend * bump[..., None] * np.array([0.6, 1.0])).astype(np.float32)
+    bg = np.full((400, 520, 3), 90, np.uint8)
+    warped, covered = warp_marker(marker, m, bg.shape[:2])
+    image = np.where(covered[..., None], warped, bg)
+    return marker, image, m
+
+
+def _err(m, truth):
+    return float(np.linalg.norm(m - truth, axis=-1).mean())
+
+
+def test_polish_follows_a_bend():
+    marker, image, truth = _scene(bend=12.0)
+    c = load_matcher("sift-h").match(marker, image)
+    before = _err(c.map, truth)
+    polished = load_matcher("sift-h+flow").match(marker, image)
+    after = _err(polished.map, truth)
+    assert before > 2.0 and after < 0.25 * before, (before, after)
+    np.testing.assert_allclose(polished.homography, c.homography)   # the planar answer is kept
+
+
+def test_polish_leaves_an_exact_map_alone():
+    marker, image, truth = _scene(bend=0.0)
+    valid = np.ones((HM, WM), bool)
+    out = polish_map(marker, image, truth, valid, PolishConfig())
+    assert _err(out, truth) < 0.1
+
+
+def test_track_corners_of_a_bent_marker_come_from_its_map():
+    from markeredit.track import map_corners, marker_corners
+
+    marker, image, truth = _scene(bend=12.0)
+    # the bulge leaves the corners where the homography puts them; a shifted map moves them
+    np.testing.assert_allclose(map_corners(truth, H), marker_corners(H, HM, WM), atol=0.05)
+    moved = truth + np.float32([2.0, -1.0])
+    np.testing.assert_allclose(map_corners(moved, H), marker_corners(H, HM, WM) + [2.0, -1.0], atol=0.05)
+    c = load_matcher("sift-h+flow").match(marker, image)
+    err = np.abs(map_corners(c.map, c.homography) - marker_corners(H, HM, WM)).max()
+    assert err < np.abs(marker_corners(c.homography, HM, WM) - marker_corners(H, HM, WM)).max()
