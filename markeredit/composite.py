@@ -134,32 +134,31 @@ TONE_BINS = 16
 
 
 def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
-    """The camera's tone response: per channel, the frame's mean value for each level of the
-    marker as printed, ``(3, 256)`` lookup tables, non-decreasing. A gain alone cannot say
+    """The camera's tone response, per channel a power law ``255 (v / 255) ** gamma`` as
+    ``(3, 256)`` lookup tables (the scale is the gain's business). A gain alone cannot say
     that a camera lifts the dark inks of a print more than its white paper (or that the
-    marker is a grey scan of a coloured object); a curve can. Levels the marker does not show
-    are interpolated between the measured ones and continued proportionally beyond them."""
+    marker is a grey scan of a coloured object); a curve can. One exponent per channel, fitted
+    to the medians of 16 level bins (an occluder over part of the marker does not bend it),
+    so that the curve cannot absorb the shading the gain is there for."""
     levels = np.arange(256, dtype=np.float32)
     lut = np.empty((3, 256), np.float32)
     for c in range(3):
         m, f = marker_roi[..., c][covered], frame_roi[..., c][covered]
         b = np.clip((m * (TONE_BINS / 256.0)).astype(np.int64), 0, TONE_BINS - 1)
         n = np.bincount(b, minlength=TONE_BINS)
-        ok = n >= max(20, m.size // 2000)
-        if ok.sum() < 2:
-            lut[c] = levels * ((f.sum() + 1.0) / (m.sum() + 1.0))
-            continue
-        # medians: an occluder or a highlight over part of the marker does not bend the curve
         order = np.argsort(b, kind="stable")
         bounds = np.concatenate([[0], np.cumsum(n)])
         fs, mo = f[order], m[order]
-        x = np.float32([np.median(mo[bounds[i]:bounds[i + 1]]) for i in np.flatnonzero(ok)])
-        y = np.maximum.accumulate(np.float32([np.median(fs[bounds[i]:bounds[i + 1]])
-                                              for i in np.flatnonzero(ok)]))
-        lut[c] = np.interp(levels, x, y)
-        lo, hi = levels < x[0], levels > x[-1]
-        lut[c][lo] = levels[lo] * (y[0] / max(x[0], 1.0))
-        lut[c][hi] = levels[hi] * (y[-1] / max(x[-1], 1.0))
+        use = [i for i in np.flatnonzero(n >= max(20, m.size // 2000))]
+        x = np.float64([np.median(mo[bounds[i]:bounds[i + 1]]) for i in use])
+        y = np.float64([np.median(fs[bounds[i]:bounds[i + 1]]) for i in use])
+        good = (x >= 8) & (y >= 1)
+        gamma = 1.0
+        if good.sum() >= 3 and np.ptp(np.log(x[good])) > 0.5:
+            lx, ly, wt = np.log(x[good] / 255), np.log(y[good]), n[use][good].astype(np.float64)
+            A = np.stack([lx, np.ones_like(lx)], 1) * np.sqrt(wt)[:, None]
+            gamma = float(np.clip(np.linalg.lstsq(A, ly * np.sqrt(wt), rcond=None)[0][0], 0.4, 2.5))
+        lut[c] = 255.0 * (levels / 255.0) ** gamma
     return lut
 
 
@@ -190,19 +189,25 @@ class Light:
 
 
 def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
-                   sigma: float, rounds: int = 2) -> Light:
-    """Fit ``Light`` on the ``covered`` pixels by alternating the tone curve (given the gain)
-    and the smooth gain (given the tone), starting from no shading."""
-    gain = np.ones_like(frame_roi, dtype=np.float32)
+                   sigma: float, rounds: int = 2, margin: float = 0.85) -> Light:
+    """Fit ``Light`` on the ``covered`` pixels: the smooth gain alone (a linear camera), and
+    the gain with a tone curve (alternating the curve given the gain and the gain given the
+    curve); the curve is kept only if it explains the frame clearly better (its median error
+    below ``margin`` times the gain's alone)."""
+    ident = np.tile(np.arange(256, dtype=np.float32), (3, 1))
+    linear = Light(shading(frame_roi, marker_roi, covered, sigma), ident)
     # The curve is read where the marker is locally flat: there blur and a slight
     # misregistration leave the frame's value alone (elsewhere they flatten the curve).
     k = np.ones((7, 7), np.uint8)
     flat = covered & ((cv2.dilate(marker_roi, k) - cv2.erode(marker_roi, k)).max(-1) < 16)
     flat = flat if flat.sum() >= 200 else covered
+    gain = linear.gain
     for _ in range(rounds):
         tone = tone_curve(frame_roi / np.maximum(gain, 1e-3), marker_roi, flat)
         gain = shading(frame_roi, apply_tone(marker_roi, tone), covered, sigma)
-    return Light(gain, tone)
+    curved = Light(gain, tone)
+    err = lambda L: float(np.median(np.abs(frame_roi - L(marker_roi))[covered]))
+    return curved if err(curved) < margin * err(linear) else linear
 
 
 def blur_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
