@@ -31,11 +31,15 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _video_out(p: argparse.ArgumentParser) -> None:
+def _debug(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crf", type=int, default=18, help="H.264 quality, 0 (lossless) to 51 (default 18)")
+    p.add_argument("--debug", help="also write a debug video (a picture for a photo): tracked "
+                   "outline, confidence, occlusion matte, frame number")
+
+
+def _video_out(p: argparse.ArgumentParser) -> None:
+    _debug(p)
     p.add_argument("--planar", action="store_true", help="follow the homography only, not bends")
-    p.add_argument("--debug", help="also write a debug video: tracked outline, confidence, "
-                   "occlusion matte, frame number")
     p.add_argument("--relight", default="on", choices=("on", "off"),
                    help="give the insert the light the marker is under (default on)")
     p.add_argument("--occlusion", default="on", choices=("on", "off"),
@@ -63,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--csv", help="also write corner pins as CSV")
     t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
     t.add_argument("--stride", type=int, default=8, help="marker pixels between saved map samples (default 8)")
+    _debug(t)
     _common(t)
 
     a = sub.add_parser("insert-ad", help="replace the marker by another picture in every frame",
@@ -136,18 +141,18 @@ def cmd_track(a) -> int:
 
         info = probe(a.video)
         fps, w, h = info.fps, info.width, info.height
-    _check_outputs(a, a.output, a.csv, a.maps)
+    _check_outputs(a, a.output, a.csv, a.maps, a.debug)
     matcher = _matcher(a)
     meta = {"video": a.video, "method": matcher.name, "fps": fps, "size": [w, h],
             "convention": "pixel centres at integer coordinates, x right, y down; "
                           "homography maps marker pixels to frame pixels"}
     kw = dict(names=a.marker, csv=a.csv, maps=a.maps, stride=a.stride, overwrite=a.overwrite,
-              inputs=tuple(a.marker))
+              inputs=tuple(a.marker), debug=a.debug)
     if photo:
         kw["inputs"] = (a.video, *a.marker)
         r = save_track_image(image, markers, matcher, a.output, meta, **kw)
     else:
-        r = save_track(a.video, markers, matcher, a.output, meta, progress=not a.quiet, **kw)
+        r = save_track(a.video, markers, matcher, a.output, meta, progress=not a.quiet, crf=a.crf, **kw)
     return _report(a, "marker visible in", r.visible, r.frames, a.output)
 
 

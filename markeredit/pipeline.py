@@ -137,9 +137,9 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
                meta: dict, names: Sequence[str] | None = None, csv: str | os.PathLike | None = None,
                maps: str | os.PathLike | None = None, stride: int = 8, overwrite: bool = False,
                config: TrackerConfig = TrackerConfig(), progress: bool = True,
-               inputs: tuple = ()) -> RunSummary:
+               inputs: tuple = (), debug: str | os.PathLike | None = None, crf: int = 18) -> RunSummary:
     """Track every marker and write the track file (one track per marker), and optionally
-    corner pins (CSV) and the dense maps.
+    corner pins (CSV), the dense maps and the debug view (a video, see composite.debug_frame).
 
     maps: an ``.npz`` holding, for marker ``k``, ``maps_k`` float32 ``(frames, ceil(Hm/stride),
     ceil(Wm/stride), 2)`` (frame pixels of the marker pixels ``(stride*j, stride*i)``, NaN
@@ -157,17 +157,25 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
     ins = (video, *inputs)
     tracks: list[list[FrameTrack]] = [[] for _ in markers]
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
+        dbg = stack.enter_context(_debug_writer(debug, info, ins, overwrite, crf))
         stores = []
         if maps:
             stores = [(stack.enter_context(DiskArray(Path(tmp) / f"maps{k}.raw", (gh, gw, 2), np.float32)),
                        stack.enter_context(DiskArray(Path(tmp) / f"conf{k}.raw", (gh, gw), np.float16)))
                       for k, (gh, gw) in enumerate(grids)]
-        for states in track_states(video, markers, matcher, config, progress):
+        trackers = [MarkerTracker(matcher, m, info.fps, config) for m in markers]
+        frames = tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress)
+        for frame, states in track_many(((f, f) for f in frames), trackers, config):
+            view = frame
             for k, (s, marker) in enumerate(zip(states, markers)):
                 hm, wm = marker.shape[:2]
                 tracks[k].append(_record(s, info.fps, (hm, wm)))
                 if stores and s.index < info.frames:
                     stores[k][0][s.index], stores[k][1][s.index] = _map_sample(s, (hm, wm), stride)
+                if dbg is not None:
+                    view = debug_frame(view, s, (hm, wm), row=k)
+            if dbg is not None:
+                dbg.write(view)
         sizes = _write_tracks(output, csv, meta, names, markers, tracks, ins, overwrite)
         if maps:
             with atomic_output(maps, inputs=ins, overwrite=overwrite) as t, zipfile.ZipFile(t, "w") as z:
@@ -185,8 +193,10 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
 def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher, output: str | os.PathLike,
                      meta: dict, names: Sequence[str] | None = None, csv: str | os.PathLike | None = None,
                      maps: str | os.PathLike | None = None, stride: int = 8, overwrite: bool = False,
-                     inputs: tuple = ()) -> RunSummary:
-    """track on one photo: the same files as ``save_track``, with one frame."""
+                     inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
+    """track on one photo: the same files as ``save_track``, with one frame (the debug view a
+    picture)."""
+    from nm_core.images import save_image
     from nm_core.outputs import atomic_output
 
     names = list(names or [f"marker {k}" for k in range(len(markers))])
@@ -201,6 +211,12 @@ def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher, 
             arrays[f"marker_size_{k}"] = np.array(sizes[k])
         with atomic_output(maps, inputs=inputs, overwrite=overwrite) as t, open(t, "wb") as f:
             np.savez(f, **arrays)
+    if debug:
+        view = image
+        for k, (s, m) in enumerate(zip(states, markers)):
+            view = debug_frame(view, s, m.shape[:2], row=k)
+        with atomic_output(debug, inputs=inputs, overwrite=overwrite) as t:
+            save_image(t, view)
     return RunSummary(1, [int(s.visible) for s in states])
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import assert_clean_error, run_cli
-from nm_core.images import save_image
+from nm_core.images import load_image, save_image
 from nm_core.synth.posters import make_poster
 from markeredit.track import marker_corners
 
@@ -55,10 +55,13 @@ def clip(tmp_path_factory):
 
 
 def test_track_writes_json_and_csv_that_follow_the_marker(clip, tmp_path):
-    out, pins = tmp_path / "t.json", tmp_path / "t.csv"
+    from markeredit.video import probe
+
+    out, pins, dbg = tmp_path / "t.json", tmp_path / "t.csv", tmp_path / "debug.mp4"
     r = run_cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png",
-                "-o", out, "--csv", pins, "--quiet")
+                "-o", out, "--csv", pins, "--debug", dbg, "--quiet")
     assert r.returncode == 0, r.stderr
+    assert probe(dbg).frames == 12
     data = json.loads(out.read_text())
     assert data["fps"] == 10 and len(data["tracks"]) == 1
     frames = data["tracks"][0]["frames"]
@@ -316,8 +319,9 @@ def test_track_on_a_photo(pair_clip, tmp_path):
     photo, Ha, Hb = two_posters(3, a, b)
     save_image(tmp_path / "photo.png", photo)
     r = run_cli("markeredit", "track", tmp_path / "photo.png", "--marker", d / "a.png", "--marker", d / "b.png",
-                "-o", tmp_path / "t.json", "--maps", tmp_path / "m.npz", "--quiet")
+                "-o", tmp_path / "t.json", "--maps", tmp_path / "m.npz", "--debug", tmp_path / "d.png", "--quiet")
     assert r.returncode == 0, r.stderr
+    assert load_image(tmp_path / "d.png").shape == photo.shape
     tracks = json.loads((tmp_path / "t.json").read_text())["tracks"]
     for t, H in zip(tracks, (Ha, Hb)):
         assert len(t["frames"]) == 1 and t["frames"][0]["visible"]
