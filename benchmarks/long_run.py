@@ -52,7 +52,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--size", default="160x120")
-    ap.add_argument("--method", default="sift-h")
+    ap.add_argument("--method", default="sift-h+flow")
     ap.add_argument("--out", default="data/long_run")
     a = ap.parse_args()
     w, h = (int(v) for v in a.size.split("x"))

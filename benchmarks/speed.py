@@ -1,7 +1,7 @@
 """Frames per second of each markeredit command at 640x480 and 1280x720, beside the floor:
 ffmpeg alone decoding and re-encoding the same video. Then where the time goes, per stage.
 
-    python benchmarks/speed.py [--frames 60] [--method sift-h] [--out data/speed]
+    python benchmarks/speed.py [--frames 60] [--method sift-h+flow] [--out data/speed]
 """
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def timed(cmd: list[str]) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--method", default="sift-h")
+    ap.add_argument("--method", default="sift-h+flow")
     ap.add_argument("--out", default="data/speed")
     a = ap.parse_args()
     out = Path(a.out)

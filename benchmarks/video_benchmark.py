@@ -231,7 +231,7 @@ def run_cli(*args) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--method", default="sift-h")
+    ap.add_argument("--method", default="sift-h+flow")
     ap.add_argument("--out", default="data/video_bench")
     ap.add_argument("--variants", help="comma-separated subset of " + ",".join(v.name for v in VARIANTS))
     args = ap.parse_args()

@@ -21,10 +21,10 @@ def _region(text: str) -> tuple[int, int, int, int]:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    # sift-h by default on video: per frame it is as exact on flat markers and several times
-    # faster than the network (see the README's video benchmark); --method neural for bends.
-    p.add_argument("--method", default="sift-h", help="nm_core method: sift-h (default), neural, "
-                   "neural-only, orb-h")
+    # SIFT+H polished by optical flow by default on video: as exact as the network on flat
+    # markers, it follows bends, and it is several times faster (see the README's benchmarks).
+    p.add_argument("--method", default="sift-h+flow", help="nm_core method: sift-h+flow (default), "
+                   "sift-h, neural, neural+flow, neural-only, orb-h")
     p.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")

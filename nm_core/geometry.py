@@ -72,8 +72,10 @@ def sample(img: np.ndarray, m: np.ndarray, border_value=0) -> np.ndarray:
 
 
 def fit_homography(m: np.ndarray, weight: np.ndarray | None = None, stride: int = 4,
-                   thresh: float = 3.0) -> np.ndarray | None:
-    """Robust best-fit marker->image homography of a dense map.
+                   thresh: float = 3.0, robust: bool = True) -> np.ndarray | None:
+    """Best-fit marker->image homography of a dense map: robust (MAGSAC), or with
+    ``robust=False`` least squares over all usable pixels (smooth in the map: a bent
+    surface's fit does not jump between inlier sets from frame to frame).
 
     m: ``(h, w, 2)`` map; weight: ``(h, w)`` confidence, pixels below 0.5 are ignored.
     Returns ``(3, 3)`` float64 or None when fewer than 8 usable pixels remain.
@@ -85,8 +87,11 @@ def fit_homography(m: np.ndarray, weight: np.ndarray | None = None, stride: int 
         ok &= weight[::stride, ::stride].reshape(-1) >= 0.5
     if ok.sum() < 8:
         return None
-    H, _ = cv2.findHomography(grid[ok], dst[ok], cv2.USAC_MAGSAC, thresh, maxIters=2000,
-                              confidence=0.999)
+    if robust:
+        H, _ = cv2.findHomography(grid[ok], dst[ok], cv2.USAC_MAGSAC, thresh, maxIters=2000,
+                                  confidence=0.999)
+    else:
+        H, _ = cv2.findHomography(grid[ok], dst[ok], 0)
     if H is None or not np.isfinite(H).all():
         return None
     return H / H[2, 2]

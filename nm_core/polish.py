@@ -17,15 +17,17 @@ import cv2
 import numpy as np
 
 from .correspondence import Correspondence
-from .geometry import inside, pixel_grid, resize_map, sample, sample_replicate
+from .geometry import fit_homography, inside, pixel_grid, resize_map, sample, sample_replicate
 
 
 @dataclass(frozen=True)
 class PolishConfig:
-    passes: int = 2          # flow passes, each on the image pulled back along the last
+    passes: int = 3          # flow passes, each on the image pulled back along the last
     max_side: int = 320      # longer side of the working grid the flow is computed on
     smooth: float = 0.03     # smoothing of the residual, as a share of the working diagonal
     accept: float = 0.9      # kept only if the alignment error falls below this share of before
+    min_shift: float = 0.5   # ... and it moves the map by more than this (image px, mean): below,
+                             # the flow's own noise is as large as what it corrects
 
 
 def _detail(img: np.ndarray) -> np.ndarray:
@@ -52,13 +54,26 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
     """The map ``m`` ``(Hm, Wm, 2)`` (marker -> image pixels) polished by optical flow over the
     marker pixels ``valid`` ``(Hm, Wm)``; ``m`` itself where the polish does not help."""
     hm, wm = marker.shape[:2]
-    s = min(1.0, config.max_side / max(hm, wm))
+    # Work at the marker's resolution in the image (no finer): a marker shown smaller than its
+    # pixels is blurred there, and flow between a sharp and a blurred copy fits the blur.
+    gy, gx = np.gradient(np.where(valid[..., None], m, np.nan), axis=(0, 1))
+    shown = float(np.sqrt(np.nanmedian(np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0]))))
+    s = min(1.0, config.max_side / max(hm, wm), shown if np.isfinite(shown) and shown > 0 else 1.0)
     h, w = max(8, round(hm * s)), max(8, round(wm * s))
     mk = cv2.resize(marker, (w, h), interpolation=cv2.INTER_AREA) if s < 1 else marker
     ref = _detail(mk)
     ms = resize_map(m, h, w)
     ok = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
     ok &= inside(ms, *image.shape[:2])
+    if ok.sum() < 64:
+        return m
+    # flow is unreliable along the marker's border (half the patch is outside it, and the
+    # frame there mixes in the background): the residual is continued from inside, and the
+    # alignment is judged inside
+    b = max(6, round(0.02 * max(h, w)))
+    inner = np.zeros((h, w), bool)
+    inner[b:-b, b:-b] = True
+    ok &= inner
     if ok.sum() < 64:
         return m
     before = alignment_error(ref, image, ms, ok)
@@ -68,7 +83,7 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     grid = pixel_grid(h, w).astype(np.float32)
     cur = ms
-    for _ in range(config.passes):
+    for k in range(config.passes):
         pulled = _detail(sample(image, cur))
         flow = dis.calc(_to8(ref), _to8(pulled), None)        # ref(x) ~ pulled(x + flow(x))
         q = grid + flow
@@ -77,7 +92,12 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
         step = sample_replicate(cur, q) - cur
         step = blur(step * wgt[..., None]) / blur(wgt)[..., None]
         cur = cur + step
+        # one pass tells whether there is anything to gain (a flat poster's exact fit: no)
+        if k == 0 and not alignment_error(ref, image, cur, ok) < config.accept * before:
+            return m
     if not alignment_error(ref, image, cur, ok) < config.accept * before:
+        return m
+    if float(np.linalg.norm(cur - ms, axis=-1)[ok].mean()) <= config.min_shift:
         return m
     # compose the smooth residual at full resolution: upsampling the residual (not the map)
     # keeps the border exact
@@ -105,5 +125,8 @@ class PolishedMatcher:
         m = polish_map(marker, image, start, valid, self.config)
         if m is start:
             return c
-        return Correspondence(np.where(np.isfinite(c.map), m, np.nan).astype(np.float32),
-                              c.confidence, c.homography)
+        m = np.where(np.isfinite(c.map), m, np.nan).astype(np.float32)
+        # the homography of the surface the polished map describes: on a bend the base's fit
+        # to sparse matches wobbles from frame to frame, and smoothing over time follows it
+        H = fit_homography(m, c.confidence, robust=False)
+        return Correspondence(m, c.confidence, H if H is not None else c.homography)

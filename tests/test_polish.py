@@ -34,7 +34,10 @@ def test_polish_follows_a_bend():
     polished = load_matcher("sift-h+flow").match(marker, image)
     after = _err(polished.map, truth)
     assert before > 2.0 and after < 0.25 * before, (before, after)
-    np.testing.assert_allclose(polished.homography, c.homography)   # the planar answer is kept
+    # its homography is the best fit to the polished map, not SIFT's fit to the bend
+    from nm_core.geometry import fit_homography
+
+    np.testing.assert_allclose(polished.homography, fit_homography(polished.map, polished.confidence, robust=False))
 
 
 def test_polish_leaves_an_exact_map_alone():
