@@ -25,8 +25,8 @@ class PolishConfig:
     passes: int = 3          # flow passes, each on the image pulled back along the last
     max_side: int = 320      # longer side of the working grid the flow is computed on
     smooth: float = 0.03     # smoothing of the residual, as a share of the working diagonal
-    accept: float = 0.9      # kept only if the alignment error falls below this share of before
-    min_shift: float = 0.5   # ... and it moves the map by more than this (image px, mean): below,
+    accept: float = 0.8      # kept only if the alignment error falls below this share of before
+    min_shift: float = 0.75  # ... and it moves the map by more than this (image px, mean): below,
                              # the flow's own noise is as large as what it corrects
 
 
