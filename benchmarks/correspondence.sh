@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The README's correspondence tables: FlyingMarkers test set (200 pairs, 640x480,
-# photometric "default", seed 1, built-in test pool) and the three Oxford sequences.
+# photometric "default", seed 1, built-in test pool), the three Oxford sequences, and the real
+# photo pairs without ground truth (a bent print, a book on a desk: warped-marker SSIM / PSNR,
+# the paper's measure for real photos).
 #   METHODS=sift-h,orb-h bash benchmarks/correspondence.sh
 #   METHODS=neural,neural-only,sift-h,orb-h WEIGHTS=runs/small/best.pt bash benchmarks/correspondence.sh
 set -euo pipefail
@@ -23,4 +25,16 @@ if [ -d "$SHARED/oxford" ]; then
   done
 else
   echo "no $SHARED/oxford: Oxford tables skipped"
+fi
+if [ -d "$SHARED/deform" ] && [ -d "$SHARED/cover" ]; then
+  real="$OUT/real_pairs"
+  mkdir -p "$real/kanagawa_bent" "$real/book_on_desk"
+  cp "$SHARED/deform/kanagawa_1.png" "$real/kanagawa_bent/marker.png"
+  cp "$SHARED/deform/kanagawa_2.png" "$real/kanagawa_bent/image.png"
+  cp "$SHARED/cover/cv_cover.jpg" "$real/book_on_desk/marker.png"   # decoded by content, not name
+  cp "$SHARED/cover/cv_desk.png" "$real/book_on_desk/image.png"
+  nm_core eval "$real" --method "$METHODS" "${WEIGHTS_ARGS[@]}" --json "$real.$tag.json" --overwrite --quiet \
+      | tee "$real.$tag.md"
+else
+  echo "no $SHARED/deform or $SHARED/cover: real photo pairs skipped"
 fi
