@@ -118,3 +118,18 @@ def test_fine_tuning_starts_from_the_given_weights(tmp_path):
                                 init=str(tmp_path / "base" / "last.pt"))
     with pytest.raises(ValueError, match="another model config"):
         train(other, tmp_path / "bad", quiet=True)
+
+
+def test_points_on_the_horizon_stay_finite_under_the_sed_loss():
+    """A prediction on the rectifying homography's horizon (w = 0) gave NaN at step 206 of a
+    fine-tuning run; the capped SED must stay finite, and so must its gradient."""
+    from nm_core.losses import sed_loss
+    from nm_core.model.network import warp_points
+
+    M = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0], [0.01, 0, 1.0]]])
+    m = torch.zeros(1, 2, 2, 2, requires_grad=True)
+    pts = m + torch.tensor([-100.0, 5.0]).view(1, 2, 1, 1)          # x = -100: w = 0
+    F_ = torch.tensor([[[0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]])      # a pure x-translation
+    loss = sed_loss(warp_points(M, pts), F_, cap=20.0)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(m.grad).all()

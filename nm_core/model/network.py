@@ -41,7 +41,11 @@ def identity_map(b: int, h: int, w: int, image_hw: tuple[int, int], device) -> t
 def warp_points(M: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """Points ``(B, 2, H, W)`` through homographies ``(B, 3, 3)`` -> ``(B, 2, H, W)``."""
     p = torch.einsum("bij,bjhw->bihw", M[:, :, :2].to(m.dtype), m) + M[:, :, 2:, None].to(m.dtype)
-    return p[:, :2] / p[:, 2:]
+    # A wild prediction can land on the homography's horizon (w = 0): keep it finite (and far
+    # away), so that a capped loss stays finite instead of turning the step into NaN.
+    w = p[:, 2:]
+    w = torch.where(w >= 0, w.clamp_min(1e-6), w.clamp_max(-1e-6))
+    return p[:, :2] / w
 
 
 def to_eighth(m: torch.Tensor) -> torch.Tensor:
