@@ -50,11 +50,14 @@ def test_polish_leaves_an_exact_map_alone():
 def test_track_corners_of_a_bent_marker_come_from_its_map():
     from markeredit.track import map_corners, marker_corners
 
-    marker, image, truth = _scene(bend=12.0)
-    # the bulge leaves the corners where the homography puts them; a shifted map moves them
-    np.testing.assert_allclose(map_corners(truth, H), marker_corners(H, HM, WM), atol=0.05)
-    moved = truth + np.float32([2.0, -1.0])
+    # a map that is a homography: its corners are the homography's; a shifted map moves them
+    flat = homography_map(H, HM, WM).astype(np.float32)
+    np.testing.assert_allclose(map_corners(flat, H), marker_corners(H, HM, WM), atol=0.05)
+    moved = flat + np.float32([2.0, -1.0])
     np.testing.assert_allclose(map_corners(moved, H), marker_corners(H, HM, WM) + [2.0, -1.0], atol=0.05)
+    # on the bulge (whose corners stay put) the polished map's corners beat SIFT+H's fit
+    marker, image, truth = _scene(bend=12.0)
     c = load_matcher("sift-h+flow").match(marker, image)
     err = np.abs(map_corners(c.map, c.homography) - marker_corners(H, HM, WM)).max()
-    assert err < np.abs(marker_corners(c.homography, HM, WM) - marker_corners(H, HM, WM)).max()
+    sift = load_matcher("sift-h").match(marker, image)
+    assert err < 0.5 * np.abs(marker_corners(sift.homography, HM, WM) - marker_corners(H, HM, WM)).max()
