@@ -4,7 +4,8 @@ Where the frame disagrees with the marker as it should look there (the printed m
 warped and relit by the frame's own light), something covers it. The disagreement is
 measured outside the envelope of the marker's values within a couple of pixels (so that a
 slightly misregistered marker is not mistaken for an occluder) against a tolerance that
-grows with the marker's local contrast, turned into a soft matte, cleaned of specks, holes
+grows with the marker's local contrast, turned into a soft matte, cleaned of specks and of
+blobs that a small shift of the marker explains (local misregistration), holes
 filled (an occluder that happens to look like the marker under it), and kept stable over time
 by hysteresis: a marker pixel that was covered in the last frame needs less evidence to
 stay covered, so the matte's border does not flicker, and nothing trails a moving
@@ -28,6 +29,8 @@ class OcclusionConfig:
     cell: int = 4           # marker pixels per cell of the matte remembered between frames
     slack: int = 0          # frame pixels of misregistration tolerated (more misses occluders)
     min_area: int = 40      # covered blobs smaller than this (frame pixels) are noise
+    shift: int = 4          # a blob that the marker shifted by up to this many pixels explains ...
+    explained: float = 0.7  # ... over this share of it is misregistration, not an occluder
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -56,6 +59,32 @@ class OcclusionMatte:
     def reset(self) -> None:
         self.prev[:] = 0
         self.last = None
+
+    def _drop_misfits(self, core: np.ndarray, frame: np.ndarray, expected: np.ndarray,
+                      tol: np.ndarray) -> np.ndarray:
+        """Remove the blobs of ``core`` ``(h, w)`` uint8 that one shift of the expected marker
+        (up to ``shift`` pixels, the same for the whole blob) explains: a locally misregistered
+        marker moves as a piece, an occluder is not the marker under any shift."""
+        r = self.cfg.shift
+        if r <= 0 or not core.any():
+            return core
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+        h, w = core.shape
+        pad = cv2.copyMakeBorder(expected, r, r, r, r, cv2.BORDER_REPLICATE)
+        for k in range(1, n):
+            x, y, bw, bh = stats[k, :4]
+            blob = lab[y:y + bh, x:x + bw] == k
+            f = frame[y:y + bh, x:x + bw][blob]
+            t = tol[y:y + bh, x:x + bw][blob]
+            best = 0.0
+            for dy in range(-r, r + 1):
+                for dx in range(-r, r + 1):
+                    e = pad[y + r + dy:y + r + dy + bh, x + r + dx:x + r + dx + bw][blob]
+                    share = float((np.abs(f - e).max(-1) < self.cfg.low * t).mean())
+                    best = max(best, share)
+            if best >= self.cfg.explained:
+                core[lab == k] = 0
+        return core
 
     def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray) -> np.ndarray:
@@ -87,6 +116,7 @@ class OcclusionMatte:
         small = np.zeros(n, bool)
         small[1:] = stats[1:, cv2.CC_STAT_AREA] < cfg.min_area
         core[small[lab]] = 0
+        core = self._drop_misfits(core, frame, expected, tol)
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)

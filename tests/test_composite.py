@@ -39,3 +39,25 @@ def test_motion_blur_and_grain_reach_the_insert():
     # the added grain is about the frame's noise (4 levels)
     flat = grainy[inner][:, :, 0][:, [c for c in range(120) if (c + 60 - 40) % 16 not in (0, 15, 1)]]
     assert 2.5 < flat.std() < 6.0
+
+
+def test_the_matte_keeps_occluders_and_drops_local_misregistration():
+    import cv2
+
+    from markeredit.occlusion import OcclusionConfig, OcclusionMatte
+
+    rng = np.random.default_rng(9)
+    marker = make_poster(rng, 160, 200).astype(np.float32)
+    for _ in range(60):   # sharp lines: a misregistered patch of them is far off the marker
+        x, y = (int(v) for v in rng.integers(0, 160, 2))
+        cv2.line(marker, (x, y), (x + int(rng.integers(-40, 40)), y + int(rng.integers(-40, 40))),
+                 tuple(float(v) for v in rng.integers(0, 255, 3)), 3)
+    frame = marker.copy()
+    frame[40:90, 20:80] = np.roll(marker, (4, -3), (0, 1))[40:90, 20:80]   # a patch off by 5 px
+    frame[60:120, 120:180] = (205, 150, 120)                              # a hand over the poster
+    p = np.stack(np.meshgrid(np.arange(200), np.arange(160)), -1).astype(np.float32)
+    run = lambda cfg: OcclusionMatte((160, 200), cfg)((0, 0, 200, 160), frame, marker, p)
+    matte, naive = run(OcclusionConfig()), run(OcclusionConfig(shift=0))
+    assert matte[70:110, 130:170].mean() > 0.9 and naive[70:110, 130:170].mean() > 0.9
+    assert naive[45:85, 25:75].mean() > 0.1        # without the shift test the misfit shows
+    assert matte[45:85, 25:75].mean() < 0.02
