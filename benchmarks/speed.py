@@ -1,5 +1,6 @@
-"""Frames per second of each markeredit command at 640x480 and 1280x720, beside the floor:
-ffmpeg alone decoding and re-encoding the same video. Then where the time goes, per stage.
+"""Frames per second of each markeredit command at 640x480 and 1280x720 (and 640x480 with the
+poster bending, where the dense path runs), beside the floor: ffmpeg alone decoding and
+re-encoding the same video. Then where the time goes, per stage.
 
     python benchmarks/speed.py [--frames 60] [--method sift-h+flow] [--out data/speed]
 """
@@ -23,11 +24,11 @@ from markeredit.video import VideoWriter, read_frames
 from nm_core.synth.flyingmarkers import render
 from nm_core.synth.pool import _skimage_photos
 from nm_core.synth.posters import make_poster
-from nm_core.synth.warps import Warp
+from nm_core.synth.warps import TPS, Warp
 
 
-def make_video(path: Path, w: int, h: int, n: int) -> np.ndarray:
-    """A poster drifting over a photo; returns the poster."""
+def make_video(path: Path, w: int, h: int, n: int, bent: bool = False) -> np.ndarray:
+    """A poster drifting over a photo (bent in and out when ``bent``); returns the poster."""
     photos = _skimage_photos("test")
     poster = make_poster(np.random.default_rng(3), 300, 400, list(photos))
     bg = cv2.resize(photos[2], (w, h), interpolation=cv2.INTER_CUBIC)
@@ -37,7 +38,14 @@ def make_video(path: Path, w: int, h: int, n: int) -> np.ndarray:
         s = 0.5 * h / 300 * (1 + 0.1 * np.sin(i / 9))
         dst = (src - [200, 150]) * s + [w / 2 + 0.15 * w * np.sin(i / 15), h / 2]
         Hm = cv2.getPerspectiveTransform(src, dst.astype(np.float32)).astype(np.float64)
-        img, _ = render(poster, bg, Warp(Hm, (300, 400)))
+        bend = None
+        if bent:   # the middle column bulges, as in the video benchmark's bending variant
+            g = np.linspace(-1, 1, 3)
+            src3 = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+            dst3 = src3.copy()
+            dst3[[1, 4, 7], 0] += 0.12 * np.sin(i / 6)
+            bend = TPS.fit(src3, dst3)
+        img, _ = render(poster, bg, Warp(Hm, (300, 400), bend, "tps"))
         wr.write(img)
     wr.close()
     return poster
@@ -63,9 +71,10 @@ def main() -> None:
     print("| size | ffmpeg decode + encode | track | insert-ad | propagate |")
     print("|---|---|---|---|---|")
     stages = {}
-    for w, h in ((640, 480), (1280, 720)):
-        v = out / f"in_{w}x{h}.mp4"
-        poster = make_video(v, w, h, a.frames)
+    for w, h, bent in ((640, 480, False), (1280, 720, False), (640, 480, True)):
+        size = f"{w}x{h}" + (" bent" if bent else "")
+        v = out / f"in_{w}x{h}{'_bent' if bent else ''}.mp4"
+        poster = make_video(v, w, h, a.frames, bent)
         nm_core.save_image(out / "poster.png", poster)
         nm_core.save_image(out / "ad.png", _skimage_photos("test")[1])
         key = next(iter(read_frames(v))).copy()
@@ -80,7 +89,7 @@ def main() -> None:
         t_prop = timed(me + ["propagate", str(v), "--marker", str(out / f"edit_{w}.png"), "-o", str(out / "prop.mp4")]
                        + common)
         f = lambda t: f"{a.frames / t:.1f} ({floor / t:.2f})"
-        print(f"| {w}x{h} | {a.frames / floor:.1f} (1.00) | {f(t_track)} | {f(t_ins)} | {f(t_prop)} |")
+        print(f"| {size} | {a.frames / floor:.1f} (1.00) | {f(t_track)} | {f(t_ins)} | {f(t_prop)} |")
         # Where the time of insert-ad goes, stage by stage, in this process.
         m = nm_core.load_matcher(a.method)
         tracker = MarkerTracker(m, poster, 30)
@@ -105,7 +114,7 @@ def main() -> None:
             t0 = time.perf_counter()
             t["encode"] += t0 - t3
         wr.close()
-        stages[f"{w}x{h}"] = t
+        stages[size] = t
     print("\nwhere insert-ad's time goes (ms per frame)")
     print("| size | " + " | ".join(next(iter(stages.values()))) + " |")
     print("|---|" + "---|" * len(next(iter(stages.values()))))
