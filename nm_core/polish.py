@@ -54,6 +54,8 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
     """The map ``m`` ``(Hm, Wm, 2)`` (marker -> image pixels) polished by optical flow over the
     marker pixels ``valid`` ``(Hm, Wm)``; ``m`` itself where the polish does not help."""
     hm, wm = marker.shape[:2]
+    if valid.sum() < 64:
+        return m
     # Work at the marker's resolution in the image (no finer): a marker shown smaller than its
     # pixels is blurred there, and flow between a sharp and a blurred copy fits the blur.
     gy, gx = np.gradient(np.where(valid[..., None], m, np.nan), axis=(0, 1))
