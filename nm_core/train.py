@@ -291,6 +291,15 @@ class Objective(torch.nn.Module):
         return loss
 
 
+def validation_set(cfg: TrainConfig, device: str = "cpu") -> list[dict[str, torch.Tensor]]:
+    """The run's fixed validation batches: ``cfg.val_pairs`` FlyingMarkers samples (photometric
+    "default", no posed pairs) from the seed ``cfg.seed + 10000``, in batches of 8."""
+    ds = FlyingMarkersStream(replace(cfg, photometric=(("default", 1.0),), p_sed=0.0), cfg.seed + 10_000)
+    items = [ds[i] for i in range(cfg.val_pairs)]
+    return [{k: torch.stack([it[k] for it in items[i:i + 8]]).to(device) for k in items[0]}
+            for i in range(0, len(items), 8)]
+
+
 def plot_curve(log: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -385,13 +394,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
     data = DataLoader(FlyingMarkersStream(cfg, cfg.seed), batch_size=per_rank,
                       sampler=IndexRange(step * cfg.batch, end * cfg.batch, rank, world),
                       num_workers=cfg.workers, persistent_workers=cfg.workers > 0)
-    val_ds = FlyingMarkersStream(replace(cfg, photometric=(("default", 1.0),), p_sed=0.0),
-                                 cfg.seed + 10_000)
-    val = []
-    if main:
-        items = [val_ds[i] for i in range(cfg.val_pairs)]
-        for i in range(0, len(items), 8):
-            val.append({k: torch.stack([it[k] for it in items[i:i + 8]]).to(device) for k in items[0]})
+    val = validation_set(cfg, device) if main else []
 
     bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", disable=quiet or not main)
     t0, model_steps = time.time(), 0
