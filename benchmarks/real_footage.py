@@ -99,10 +99,13 @@ def main() -> None:
     covered = np.isfinite(p).all(-1)
     roi = frame[y0:y1, x0:x1]
     light = estimate_light(roi, seen, covered, max(3.0, 0.04 * float(np.hypot(*covered.shape))))
-    gam = np.log(light.tone[:, 128] / 255.0) / np.log(128 / 255.0)
-    lift = (light.tone[:, 40] / 40.0) / (light.tone[:, 220] / 220.0)
-    print(f"book photo: tone exponents R/G/B {gam[0]:.2f} / {gam[1]:.2f} / {gam[2]:.2f}; the camera "
-          f"lifts a dark ink (level 40) {lift.mean():.2f} times as much as the paper (level 220)")
+    if light.tone is None:
+        print("book photo: the light model kept the gain alone (a linear camera)")
+    else:
+        gam = np.log(light.tone[:, 128] / 255.0) / np.log(128 / 255.0)
+        lift = (light.tone[:, 40] / 40.0) / (light.tone[:, 220] / 220.0)
+        print(f"book photo: tone exponents R/G/B {gam[0]:.2f} / {gam[1]:.2f} / {gam[2]:.2f}; the camera "
+              f"lifts a dark ink (level 40) {lift.mean():.2f} times as much as the paper (level 220)")
     print(f"outputs in {out}")
 
 

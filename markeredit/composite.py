@@ -13,7 +13,7 @@ import numpy as np
 from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample
 from nm_core.synth.photometric import motion_blur
 
-from .occlusion import OcclusionMatte
+from .occlusion import OcclusionMatte, channel_max
 from .tracker import TrackState
 from .track import marker_corners
 
@@ -163,50 +163,64 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
 
 
 def apply_tone(img: np.ndarray, lut: np.ndarray) -> np.ndarray:
-    """``img`` ``(h, w, 3)`` float through the per-channel ``(3, 256)`` tone curves, with
+    """``img`` ``(..., 3)`` float through the per-channel ``(3, 256)`` tone curves, with
     linear interpolation between levels."""
-    x = np.clip(img, 0, 255)
-    i = np.minimum(x.astype(np.int64), 254)
+    x = np.clip(img, 0, 255).astype(np.float32)
+    i = np.minimum(x.astype(np.int32), 254)
     t = x - i
-    out = np.empty_like(img, dtype=np.float32)
-    for c in range(3):
-        out[..., c] = lut[c][i[..., c]] * (1 - t[..., c]) + lut[c][i[..., c] + 1] * t[..., c]
-    return out
+    i += np.int32([0, 256, 512])          # one gather over all channels of the flat tables
+    flat = lut.reshape(-1)
+    return flat[i] * (1 - t) + flat[i + 1] * t
 
 
 @dataclass(frozen=True)
 class Light:
     """The light the frame shows on the marker: ``frame ~ gain * tone(marker)``, with the
     smooth ``gain`` ``(h, w, 3)`` (shading, colour cast) and the global per-channel ``tone``
-    curves ``(3, 256)`` (the camera's response)."""
+    curves ``(3, 256)`` (the camera's response), or None for a linear camera."""
 
     gain: np.ndarray
-    tone: np.ndarray
+    tone: np.ndarray | None
 
     def __call__(self, img: np.ndarray) -> np.ndarray:
         """``img`` ``(h, w, 3)`` as it would look under this light."""
-        return self.gain * apply_tone(img, self.tone)
+        return self.gain * (img if self.tone is None else apply_tone(img, self.tone))
+
+
+SAMPLES = 20_000   # pixels the tone curve and the model choice are read from
 
 
 def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
-                   sigma: float, rounds: int = 2, margin: float = 0.85) -> Light:
+                   sigma: float, curve: bool | None = None, rounds: int = 2,
+                   margin: float = 0.85) -> Light:
     """Fit ``Light`` on the ``covered`` pixels: the smooth gain alone (a linear camera), and
     the gain with a tone curve (alternating the curve given the gain and the gain given the
-    curve); the curve is kept only if it explains the frame clearly better (its median error
-    below ``margin`` times the gain's alone)."""
-    ident = np.tile(np.arange(256, dtype=np.float32), (3, 1))
-    linear = Light(shading(frame_roi, marker_roi, covered, sigma), ident)
+    curve). With ``curve=None`` the curve is kept only if it explains the frame clearly better
+    (its median error on the marker's flat pixels below ``margin`` times the gain's alone);
+    True or False imposes it."""
+    linear = Light(shading(frame_roi, marker_roi, covered, sigma), None)
+    if curve is False:
+        return linear
     # The curve is read where the marker is locally flat: there blur and a slight
     # misregistration leave the frame's value alone (elsewhere they flatten the curve).
     k = np.ones((7, 7), np.uint8)
-    flat = covered & ((cv2.dilate(marker_roi, k) - cv2.erode(marker_roi, k)).max(-1) < 16)
+    flat = covered & (channel_max(cv2.dilate(marker_roi, k) - cv2.erode(marker_roi, k)) < 16)
     flat = flat if flat.sum() >= 200 else covered
+    # a regular subsample is as good as every pixel for 16 bins, and a fraction of the cost
+    ys, xs = np.nonzero(flat)
+    step = max(1, len(ys) // SAMPLES)
+    ys, xs = ys[::step], xs[::step]
+    f_s, m_s = frame_roi[ys, xs][None], marker_roi[ys, xs][None]
+    ok = np.ones(f_s.shape[:2], bool)
     gain = linear.gain
     for _ in range(rounds):
-        tone = tone_curve(frame_roi / np.maximum(gain, 1e-3), marker_roi, flat)
+        tone = tone_curve(f_s / np.maximum(gain[ys, xs][None], 1e-3), m_s, ok)
         gain = shading(frame_roi, apply_tone(marker_roi, tone), covered, sigma)
     curved = Light(gain, tone)
-    err = lambda L: float(np.median(np.abs(frame_roi - L(marker_roi))[covered]))
+    if curve:
+        return curved
+    err = lambda L: float(np.median(np.abs(f_s[0] - L.gain[ys, xs] * (m_s[0] if L.tone is None
+                                                                       else apply_tone(m_s[0], L.tone)))))
     return curved if err(curved) < margin * err(linear) else linear
 
 
@@ -223,12 +237,12 @@ def blur_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
                       iterations=int(np.ceil(speed / 2)) + 1).astype(bool)
     if speed < 1.5 or inner.sum() < 50:
         return 0.0
-    best, best_err = 0.0, float(np.abs(frame - expected).max(-1)[inner].mean())
+    best, best_err = 0.0, float(channel_max(np.abs(frame - expected))[inner].mean())
     for f in (0.25, 0.5, 0.75, 1.0):
         L = f * speed
         if L < 1.5:
             continue
-        err = float(np.abs(frame - motion_blur(expected, L, angle)).max(-1)[inner].mean())
+        err = float(channel_max(np.abs(frame - motion_blur(expected, L, angle)))[inner].mean())
         if err < 0.97 * best_err:
             best, best_err = L, err
     return best
@@ -242,6 +256,11 @@ def marker_motion(prev: TrackState | None, state: TrackState, marker_hw: tuple[i
     c = np.array([[marker_hw[1] / 2 - 0.5, marker_hw[0] / 2 - 0.5]])
     d = apply_homography(state.homography, c)[0] - apply_homography(prev.homography, c)[0]
     return (float(d[0]), float(d[1])) if np.isfinite(d).all() else None
+
+
+def _grey(marker: np.ndarray) -> bool:
+    """Whether the marker picture holds no colour (a grey scan)."""
+    return marker.ndim == 2 or bool((marker[..., 0] == marker[..., 1]).all() and (marker[..., 1] == marker[..., 2]).all())
 
 
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
@@ -295,10 +314,10 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
             light = estimate_light(roi, seen, covered, sigma)
             # Light measured on what is plainly the marker (then the matte against it).
-            rough = np.abs(roi - light(seen)).max(-1) > PLAINLY_NOT_MARKER
+            rough = channel_max(np.abs(roi - light(seen))) > PLAINLY_NOT_MARKER
             clean = covered & ~rough
             if clean.any():
-                light = estimate_light(roi, seen, clean, sigma)
+                light = estimate_light(roi, seen, clean, sigma, curve=light.tone is not None)
             expected = light(seen)
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
@@ -311,7 +330,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     light = Light(motion_blur(light.gain, L, angle), light.tone)
                     a = ab
             if occlusion is not None:
-                if marker.ndim == 2 or np.ptp(seen[covered], axis=-1).max() == 0:
+                if _grey(marker):
                     # a grey marker says nothing of colour: judge cover by luma alone
                     matte = occlusion((x0, y0, x1, y1), np.repeat(roi.mean(-1, keepdims=True), 3, -1),
                                       np.repeat(expected.mean(-1, keepdims=True), 3, -1), p)

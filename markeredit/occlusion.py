@@ -33,6 +33,12 @@ class OcclusionConfig:
     explained: float = 0.7  # ... over this share of it is misregistration, not an occluder
 
 
+def channel_max(a: np.ndarray) -> np.ndarray:
+    """The largest of the 3 channels of ``a`` ``(..., 3)`` -> ``(...)`` (several times faster
+    than ``a.max(-1)``, which reduces along the contiguous axis)."""
+    return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
+
+
 def fill_holes(mask: np.ndarray) -> np.ndarray:
     """Fill the holes of a uint8 0/1 mask ``(h, w)``: regions it encloses that do not reach
     the border. Where an occluder happens to look like the marker under it (a hand over a
@@ -80,7 +86,7 @@ class OcclusionMatte:
             for dy in range(-r, r + 1):
                 for dx in range(-r, r + 1):
                     e = pad[y + r + dy:y + r + dy + bh, x + r + dx:x + r + dx + bw][blob]
-                    share = float((np.abs(f - e).max(-1) < self.cfg.low * t).mean())
+                    share = float((channel_max(np.abs(f - e)) < self.cfg.low * t).mean())
                     best = max(best, share)
             if best >= self.cfg.explained:
                 core[lab == k] = 0
@@ -97,7 +103,7 @@ class OcclusionMatte:
         # count as covered: a misregistered marker stays inside it, an occluder does not.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
         lo, hi = cv2.erode(expected, k), cv2.dilate(expected, k)
-        off = np.maximum(np.maximum(lo - frame, frame - hi), 0).max(-1)
+        off = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
         luma = expected.mean(-1)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
         tol = cfg.noise + cfg.edge * contrast
