@@ -312,12 +312,12 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         covered = (a > 0.99) & np.isfinite(p).all(-1)
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
-            light = estimate_light(roi, seen, covered, sigma)
-            # Light measured on what is plainly the marker (then the matte against it).
+            # The gain alone finds what is plainly not the marker; the light, tone curve and
+            # all, is then measured on the rest (and the matte against it).
+            light = estimate_light(roi, seen, covered, sigma, curve=False)
             rough = channel_max(np.abs(roi - light(seen))) > PLAINLY_NOT_MARKER
             clean = covered & ~rough
-            if clean.any():
-                light = estimate_light(roi, seen, clean, sigma, curve=light.tone is not None)
+            light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
