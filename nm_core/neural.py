@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from .correspondence import Correspondence
 from .geometry import (apply_homography, fit_homography, homography_map, inside, pixel_grid,
                        rectify, resize_map, sample, sample_replicate, scale_matrix)
+from .polish import fine_detail
 
 DEFAULT_WEIGHTS = "markernet_small.pt"
 
@@ -75,16 +76,10 @@ def rectify_along(image: np.ndarray, m: np.ndarray, size: tuple[int, int]) -> np
     return sample(image, mw)
 
 
-def _detail(img: np.ndarray) -> np.ndarray:
-    """The fine detail of an RGB image: luma minus its blur (lighting and shading cancel)."""
-    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    return g - cv2.GaussianBlur(g, (0, 0), 3)
-
-
 def alignment_error(marker: np.ndarray, image: np.ndarray, m: np.ndarray, mask: np.ndarray) -> float:
     """Mean absolute difference of fine detail between the marker ``(hm, wm, 3)`` and the
     image pulled back along the map ``m`` ``(hm, wm, 2)``, over ``mask`` ``(hm, wm)``."""
-    return float(np.abs(_detail(sample(image, m)) - _detail(marker))[mask].mean())
+    return float(np.abs(fine_detail(sample(image, m), False) - fine_detail(marker, False))[mask].mean())
 
 
 class NeuralMatcher:

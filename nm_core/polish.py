@@ -30,13 +30,13 @@ class PolishConfig:
                              # the flow's own noise is as large as what it corrects
 
 
-def _detail(img: np.ndarray) -> np.ndarray:
-    """Contrast-normalised fine detail of an RGB image ``(h, w, 3)`` -> ``(h, w)`` float32: luma
-    minus its blur, divided by its local amplitude, so a dim or low-contrast frame of the marker
-    looks like the marker."""
+def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
+    """The fine detail of an RGB image ``(h, w, 3)`` -> ``(h, w)`` float32: luma minus its blur
+    (light and shading cancel); ``normalise`` also divides it by its local amplitude, so that a
+    dim or low-contrast view of the marker looks like the marker."""
     g = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
     d = g - cv2.GaussianBlur(g, (0, 0), 3)
-    return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0)
+    return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0) if normalise else d
 
 
 def _to8(d: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ def _to8(d: np.ndarray) -> np.ndarray:
 def alignment_error(marker_detail: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray) -> float:
     """Mean absolute difference of normalised detail between the marker and the image pulled
     back along ``m`` ``(h, w, 2)``, over ``valid`` ``(h, w)``."""
-    return float(np.abs(_detail(sample(image, m)) - marker_detail)[valid].mean())
+    return float(np.abs(fine_detail(sample(image, m)) - marker_detail)[valid].mean())
 
 
 def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray,
@@ -63,7 +63,7 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
     s = min(1.0, config.max_side / max(hm, wm), shown if np.isfinite(shown) and shown > 0 else 1.0)
     h, w = max(8, round(hm * s)), max(8, round(wm * s))
     mk = cv2.resize(marker, (w, h), interpolation=cv2.INTER_AREA) if s < 1 else marker
-    ref = _detail(mk)
+    ref = fine_detail(mk)
     ms = resize_map(m, h, w)
     ok = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
     ok &= inside(ms, *image.shape[:2])
@@ -86,7 +86,7 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
     grid = pixel_grid(h, w).astype(np.float32)
     cur = ms
     for k in range(config.passes):
-        pulled = _detail(sample(image, cur))
+        pulled = fine_detail(sample(image, cur))
         flow = dis.calc(_to8(ref), _to8(pulled), None)        # ref(x) ~ pulled(x + flow(x))
         q = grid + flow
         fit = np.abs(sample_replicate(pulled[..., None], q)[..., 0] - ref)
