@@ -10,7 +10,6 @@ homography that moves the raw corners to the smoothed ones, so bends survive it.
 """
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass, replace
 
 import cv2
@@ -18,6 +17,7 @@ import numpy as np
 
 from nm_core import Correspondence
 from nm_core.geometry import apply_homography, pixel_grid
+from nm_core.matchers import accepts_init
 
 from .track import marker_corners
 
@@ -159,15 +159,6 @@ def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
     return bool(np.nanmax(d, initial=0.0) < tol)
 
 
-def _accepts_init(matcher) -> bool:
-    if hasattr(matcher, "accepts_init"):
-        return bool(matcher.accepts_init)
-    try:
-        return "init" in inspect.signature(matcher.match).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 class MarkerTracker:
     """Follow one marker through frames given in order (forward or backward)."""
 
@@ -177,7 +168,7 @@ class MarkerTracker:
         starts fully opaque instead of fading in."""
         self.matcher, self.marker, self.cfg = matcher, marker, config
         self.fps = fps
-        self.warm = _accepts_init(matcher)
+        self.warm = accepts_init(matcher)
         self.prev: Correspondence | None = None
         self.alpha = 1.0 if shown else 0.0
         self.index = -1

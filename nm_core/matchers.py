@@ -1,6 +1,7 @@
 """The registry of matchers behind ``nm_core.load_matcher``."""
 from __future__ import annotations
 
+import inspect
 from typing import Protocol
 
 import numpy as np
@@ -19,6 +20,17 @@ class Matcher(Protocol):
 
 
 METHODS = ("sift-h", "orb-h", "neural", "neural-only", "sift-h+flow", "neural+flow")
+
+
+def accepts_init(matcher) -> bool:
+    """Whether ``matcher.match`` takes a starting map (``init=``): its ``accepts_init``
+    attribute where it has one (a wrapper, which knows its base), else its signature."""
+    if hasattr(matcher, "accepts_init"):
+        return bool(matcher.accepts_init)
+    try:
+        return "init" in inspect.signature(matcher.match).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def default_method() -> str:

@@ -10,7 +10,6 @@ traded for flow noise.
 """
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 
 import cv2
@@ -18,6 +17,7 @@ import numpy as np
 
 from .correspondence import Correspondence
 from .geometry import fit_homography, inside, pixel_grid, resize_map, sample, sample_replicate
+from .matchers import accepts_init
 
 
 @dataclass(frozen=True)
@@ -112,10 +112,7 @@ class PolishedMatcher:
     def __init__(self, base, config: PolishConfig = PolishConfig()):
         self.base, self.config = base, config
         self.name = f"{base.name}+flow"
-        try:
-            self.accepts_init = "init" in inspect.signature(base.match).parameters
-        except (TypeError, ValueError):
-            self.accepts_init = False
+        self.accepts_init = accepts_init(base)
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         c = self.base.match(marker, image, init=init) if init is not None and self.accepts_init \
