@@ -18,7 +18,7 @@ import numpy as np
 
 import nm_core
 from markeredit.composite import composite, fit_ad, marker_motion
-from markeredit.occlusion import OcclusionMatte
+from markeredit.occlusion import OcclusionMatte, is_grey
 from markeredit.tracker import MarkerTracker
 from markeredit.video import VideoWriter, read_frames
 from nm_core.synth.flyingmarkers import render
@@ -96,7 +96,7 @@ def main() -> None:
         layer = fit_ad(_skimage_photos("test")[1], 300, 400, "stretch")
         t = dict.fromkeys(("decode", "match + track", "composite", "encode"), 0.0)
         wr = VideoWriter(out / "stage.mp4", w, h, 30)
-        occ, last = OcclusionMatte(poster.shape[:2]), None
+        occ, last = OcclusionMatte(poster.shape[:2], grey=is_grey(poster)), None
         t0 = time.perf_counter()
         for frame in read_frames(v):
             t1 = time.perf_counter()

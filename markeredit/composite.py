@@ -258,11 +258,6 @@ def marker_motion(prev: TrackState | None, state: TrackState, marker_hw: tuple[i
     return (float(d[0]), float(d[1])) if np.isfinite(d).all() else None
 
 
-def _grey(marker: np.ndarray) -> bool:
-    """Whether the marker picture holds no colour (a grey scan)."""
-    return marker.ndim == 2 or bool((marker[..., 0] == marker[..., 1]).all() and (marker[..., 1] == marker[..., 2]).all())
-
-
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
               occlusion: OcclusionMatte | None = None, motion: tuple[float, float] | None = None,
@@ -330,12 +325,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     light = Light(motion_blur(light.gain, L, angle), light.tone)
                     a = ab
             if occlusion is not None:
-                if _grey(marker):
-                    # a grey marker says nothing of colour: judge cover by luma alone
-                    matte = occlusion((x0, y0, x1, y1), np.repeat(roi.mean(-1, keepdims=True), 3, -1),
-                                      np.repeat(expected.mean(-1, keepdims=True), 3, -1), p)
-                else:
-                    matte = occlusion((x0, y0, x1, y1), roi, expected, p)
+                matte = occlusion((x0, y0, x1, y1), roi, expected, p)
             if relight:
                 col = light(col)
             if grain:

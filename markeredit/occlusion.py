@@ -39,6 +39,12 @@ def channel_max(a: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
 
 
+def is_grey(picture: np.ndarray) -> bool:
+    """Whether a picture ``(h, w[, 3])`` holds no colour (a grey scan)."""
+    return picture.ndim == 2 or bool((picture[..., 0] == picture[..., 1]).all()
+                                     and (picture[..., 1] == picture[..., 2]).all())
+
+
 def fill_holes(mask: np.ndarray) -> np.ndarray:
     """Fill the holes of a uint8 0/1 mask ``(h, w)``: regions it encloses that do not reach
     the border. Where an occluder happens to look like the marker under it (a hand over a
@@ -55,8 +61,11 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
 class OcclusionMatte:
     """The matte of one marker through a video; call once per frame, in order."""
 
-    def __init__(self, marker_hw: tuple[int, int], config: OcclusionConfig = OcclusionConfig()):
-        self.cfg = config
+    def __init__(self, marker_hw: tuple[int, int], config: OcclusionConfig = OcclusionConfig(),
+                 grey: bool = False):
+        """grey: the marker is a grey picture (see ``is_grey``); it says nothing of colour, so
+        cover is judged by luma alone."""
+        self.cfg, self.grey = config, grey
         c = config.cell
         self.grid = (-(-marker_hw[0] // c), -(-marker_hw[1] // c))
         self.prev = np.zeros(self.grid, np.float32)   # last matte, in marker cells
@@ -98,6 +107,9 @@ class OcclusionMatte:
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker).
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
+        if self.grey:
+            frame = np.repeat(frame.mean(-1, keepdims=True), 3, -1)
+            expected = np.repeat(expected.mean(-1, keepdims=True), 3, -1)
         on = np.isfinite(p).all(-1)
         # The frame must leave the envelope of the marker's values within a few pixels to
         # count as covered: a misregistered marker stays inside it, an occluder does not.

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .composite import Layer, composite, debug_frame, fit_ad, marker_motion
-from .occlusion import OcclusionMatte
+from .occlusion import OcclusionMatte, is_grey
 from .track import FrameTrack, map_corners, marker_corners
 from .tracker import MarkerTracker, TrackerConfig, TrackState, track_many
 from .video import VideoError, atomic_video, probe, read_frames
@@ -244,7 +244,7 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
     info = probe(video)
     layers = [fit_ad(ad, *m.shape[:2], fit) for m, ad in zip(markers, ads)]
     trackers = [MarkerTracker(matcher, m, info.fps, config) for m in markers]
-    occs = [OcclusionMatte(m.shape[:2]) if occlusion else None for m in markers]
+    occs = [OcclusionMatte(m.shape[:2], grey=is_grey(m)) if occlusion else None for m in markers]
     seen, n = [0] * len(markers), 0
     last: list[TrackState | None] = [None] * len(markers)
     ins = (video, *inputs)
@@ -279,7 +279,7 @@ def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Seque
     out, view, states = image, image if debug else None, []
     for marker, ad in zip(markers, ads):
         s = MarkerTracker(matcher, marker, 1.0).update(image)
-        occ = OcclusionMatte(marker.shape[:2]) if occlusion else None
+        occ = OcclusionMatte(marker.shape[:2], grey=is_grey(marker)) if occlusion else None
         out = composite(out, fit_ad(ad, *marker.shape[:2], fit), s, planar, marker=marker,
                         relight=relight, occlusion=occ, grain=grain)
         if debug:
@@ -395,7 +395,7 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
                 bar.update(1)
         # Forward, encoding every frame in order.
         trackers = [MarkerTracker(matcher, m, info.fps, config, shown=True) for m in markers]
-        occs = [OcclusionMatte(m.shape[:2]) if occlusion else None for m in markers]
+        occs = [OcclusionMatte(m.shape[:2], grey=is_grey(m)) if occlusion else None for m in markers]
         seen, n = [0] * K, 0
         last: list[TrackState | None] = [None] * K
         ins = (video, *inputs)

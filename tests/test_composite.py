@@ -61,3 +61,16 @@ def test_the_matte_keeps_occluders_and_drops_local_misregistration():
     assert matte[70:110, 130:170].mean() > 0.9 and naive[70:110, 130:170].mean() > 0.9
     assert naive[45:85, 25:75].mean() > 0.1        # without the shift test the misfit shows
     assert matte[45:85, 25:75].mean() < 0.02
+
+
+def test_a_grey_marker_is_judged_by_luma_not_by_colour():
+    """A grey scan of a coloured print: the frame's colours, which the marker does not have,
+    are not an occluder when the matte knows the marker is grey."""
+    from markeredit.occlusion import OcclusionMatte, is_grey
+
+    grey = np.repeat(make_poster(np.random.default_rng(5), 120, 160).mean(-1, keepdims=True), 3, -1)
+    assert is_grey(grey.astype(np.uint8)) and not is_grey(make_poster(np.random.default_rng(5), 20, 20))
+    frame = grey + np.float32([40.0, 0.0, -40.0])          # a coloured print: same luma
+    p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
+    run = lambda g: OcclusionMatte((120, 160), grey=g)((0, 0, 160, 120), frame, grey.astype(np.float32), p)
+    assert run(True).mean() < 0.01 and run(False).mean() > 0.5
