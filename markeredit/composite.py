@@ -133,6 +133,13 @@ def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, 
 TONE_BINS = 16
 
 
+def _bin_medians(values: np.ndarray, bounds: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """Medians of the runs ``values[bounds[i]:bounds[i + 1]]`` for ``i`` in ``use``, each run
+    sorted (as ``np.median`` of each run)."""
+    lo, hi = bounds[use], bounds[use + 1]
+    return 0.5 * (values[(lo + hi - 1) // 2].astype(np.float64) + values[(lo + hi) // 2])
+
+
 def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """The camera's tone response, per channel a power law ``255 (v / 255) ** gamma`` as
     ``(3, 256)`` lookup tables (the scale is the gain's business). A gain alone cannot say
@@ -146,12 +153,12 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
         m, f = marker_roi[..., c][covered], frame_roi[..., c][covered]
         b = np.clip((m * (TONE_BINS / 256.0)).astype(np.int64), 0, TONE_BINS - 1)
         n = np.bincount(b, minlength=TONE_BINS)
-        order = np.argsort(b, kind="stable")
         bounds = np.concatenate([[0], np.cumsum(n)])
-        fs, mo = f[order], m[order]
-        use = [i for i in np.flatnonzero(n >= max(20, m.size // 2000))]
-        x = np.float64([np.median(mo[bounds[i]:bounds[i + 1]]) for i in use])
-        y = np.float64([np.median(fs[bounds[i]:bounds[i + 1]]) for i in use])
+        use = np.flatnonzero(n >= max(20, m.size // 2000))
+        # both sorted bin by bin (the bins are ranges of m, so sorting m sorts them too):
+        # each bin's median is then its middle element(s)
+        x = _bin_medians(np.sort(m), bounds, use)
+        y = _bin_medians(f[np.lexsort((f, b))], bounds, use)
         good = (x >= 8) & (y >= 1)
         gamma = 1.0
         if good.sum() >= 3 and np.ptp(np.log(x[good])) > 0.5:
@@ -163,8 +170,11 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
 
 
 def apply_tone(img: np.ndarray, lut: np.ndarray) -> np.ndarray:
-    """``img`` ``(..., 3)`` float through the per-channel ``(3, 256)`` tone curves, with
-    linear interpolation between levels."""
+    """``img`` ``(..., 3)`` through the per-channel ``(3, 256)`` tone curves, with linear
+    interpolation between levels; float32. A uint8 picture is a plain lookup."""
+    if img.dtype == np.uint8:
+        table = np.ascontiguousarray(lut.T.reshape(1, 256, 3), dtype=np.float32)
+        return cv2.LUT(np.ascontiguousarray(img).reshape(-1, 1, 3), table).reshape(img.shape)
     x = np.clip(img, 0, 255).astype(np.float32)
     i = np.minimum(x.astype(np.int32), 254)
     t = x - i
@@ -303,7 +313,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     matte = None
     noise = 0.0
     if marker is not None and (relight or occlusion is not None or motion is not None or grain):
-        seen = sample(prefilter(marker, scale), p).astype(np.float32)
+        seen = sample(prefilter(marker, scale), p)   # uint8: the tone curve is a lookup
         covered = (a > 0.99) & np.isfinite(p).all(-1)
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))

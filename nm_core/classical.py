@@ -22,6 +22,8 @@ class KeypointConfig:
     min_matches: int = 4            # below this the matcher gives up
     min_inliers: int = 8            # a homography from fewer inliers is nearly always wrong
     max_pixels: int = 8_500_000     # larger pictures (beyond 4K UHD) are detected on a reduced copy
+    search_margin: float = 0.15     # with a hint (last frame's map), keypoints are detected only
+                                    # this share of the marker's extent (+ 32 px) around it
 
 
 SIFT_H = KeypointConfig(detector="sift")
@@ -30,6 +32,29 @@ ORB_H = KeypointConfig(detector="orb", max_features=5000)
 
 def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def search_window(hint: np.ndarray, height: int, width: int, margin: float,
+                  align: int = 16) -> tuple[int, int, int, int] | None:
+    """The image rectangle ``(x0, y0, x1, y1)`` to look for the marker in, given where it was:
+    the bounding box of the finite points of the map ``hint`` ``(Hm, Wm, 2)`` grown by ``margin`` times its
+    larger side plus 32 px, clipped to the ``height x width`` image. Its origin is a multiple
+    of ``align`` so that the detector's pyramid samples the same grid from frame to frame (a
+    window that moves by odd pixels would shift the coarse octaves' keypoints). None when the
+    hint has no finite point or the window would be most of the image anyway."""
+    # every 4th point and the far edges: the box of a smooth map at a fraction of the cost
+    pts = np.concatenate([hint[::4, ::4].reshape(-1, 2), hint[-1], hint[:, -1]])
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        return None
+    lo, hi = pts.min(0), pts.max(0)
+    grow = margin * float((hi - lo).max()) + 32.0
+    x0, y0 = (np.floor((lo - grow) / align) * align).astype(int)
+    x1, y1 = np.ceil(hi + grow).astype(int)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+    if x1 - x0 < 32 or y1 - y0 < 32 or (x1 - x0) * (y1 - y0) > 0.8 * width * height:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
 
 
 class KeypointHomographyMatcher:
@@ -71,11 +96,18 @@ class KeypointHomographyMatcher:
             self._cache_key = key
         return self._cache
 
-    def estimate_homography(self, marker: np.ndarray, image: np.ndarray) -> np.ndarray | None:
-        """Marker->image homography ``(3, 3)``, or None when matching fails."""
+    def estimate_homography(self, marker: np.ndarray, image: np.ndarray,
+                            window: tuple[int, int, int, int] | None = None) -> np.ndarray | None:
+        """Marker->image homography ``(3, 3)``, or None when matching fails. ``window``
+        ``(x0, y0, x1, y1)``: look only there (the keypoints of the rest are not computed)."""
         c = self.config
         k1, d1 = self._marker_features(marker)
-        k2, d2 = self._features(image)
+        if window is None:
+            k2, d2 = self._features(image)
+        else:
+            x0, y0, x1, y1 = window
+            k2, d2 = self._features(image[y0:y1, x0:x1])
+            k2 = k2 + [x0, y0]
         if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
             return None
         pairs = cv2.BFMatcher(self._norm).knnMatch(d1, d2, k=2)
@@ -95,10 +127,14 @@ class KeypointHomographyMatcher:
             return None
         return H
 
-    def match(self, marker: np.ndarray, image: np.ndarray) -> Correspondence:
-        """Correspondence of every marker pixel; all NaN with confidence 0 on failure."""
+    def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
+        """Correspondence of every marker pixel; all NaN with confidence 0 on failure.
+        ``init`` ``(Hm, Wm, 2)``: where the marker was (the last frame's map), used only to
+        narrow the search to a window around it (see ``search_window``); a marker that left
+        the window is not found, and a tracker then searches the whole image."""
         hm, wm = marker.shape[:2]
-        H = self.estimate_homography(marker, image)
+        window = None if init is None else search_window(init, *image.shape[:2], self.config.search_margin)
+        H = self.estimate_homography(marker, image, window)
         if H is None:
             return Correspondence.failed(hm, wm)
         m = homography_map(H, hm, wm)

@@ -33,8 +33,19 @@ def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def homography_map(H: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Dense map ``(h, w, 2)`` float32 of a marker of size ``h x w`` through ``H``."""
-    return apply_homography(H, pixel_grid(h, w)).astype(np.float32)
+    """Dense map ``(h, w, 2)`` float32 of a marker of size ``h x w`` through ``H``
+    (as ``apply_homography`` on ``pixel_grid``, without building the grid: a video calls this
+    every frame)."""
+    xs, ys = np.arange(w, dtype=np.float64)[None, :], np.arange(h, dtype=np.float64)[:, None]
+    den = H[2, 0] * xs + H[2, 1] * ys + H[2, 2]
+    at_infinity = np.abs(den) < 1e-12
+    out = np.empty((h, w, 2), np.float32)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = 1.0 / den
+        out[..., 0] = (H[0, 0] * xs + H[0, 1] * ys + H[0, 2]) * inv
+        out[..., 1] = (H[1, 0] * xs + H[1, 1] * ys + H[1, 2]) * inv
+    out[at_infinity] = np.nan
+    return out
 
 
 def scale_matrix(sx: float, sy: float) -> np.ndarray:

@@ -162,7 +162,7 @@ class NeuralMatcher:
         hm, wm = marker.shape[:2]
         H, W = image.shape[:2]
         H0 = fit_homography(init) if init is not None else None
-        Hc = self.start.match(marker, image).homography if self.start is not None else None
+        Hc = self.start.match(marker, image, init=init).homography if self.start is not None else None
         if H0 is None:
             H0 = Hc if Hc is not None else self.global_homography(marker, image)
         if H0 is None:

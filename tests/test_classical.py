@@ -32,3 +32,35 @@ def test_baseline_failure_is_nan_and_zero_not_an_exception(method):
 def test_unknown_method_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown method"):
         nm_core.load_matcher("nope")
+
+
+
+def test_a_hint_narrows_the_search_and_a_wrong_hint_fails_instead_of_guessing():
+    """Video tracking hands sift-h the last frame's map: keypoints are then detected only in a
+    window around it. The marker near the hint is found as without one; a hint far from it
+    (the marker jumped: a cut) finds nothing, and the tracker then searches the whole frame."""
+    import cv2
+
+    from nm_core.classical import search_window
+    from nm_core.geometry import homography_map
+    from nm_core.synth.flyingmarkers import render
+    from nm_core.synth.pool import _skimage_photos
+    from nm_core.synth.posters import make_poster
+    from nm_core.synth.warps import Warp
+
+    photos = _skimage_photos("test")
+    poster = make_poster(np.random.default_rng(5), 150, 200, list(photos))
+    bg = cv2.resize(photos[2], (640, 480), interpolation=cv2.INTER_AREA)
+    H = np.array([[0.9, 0.1, 60], [-0.05, 1.0, 80], [1e-4, 0, 1.0]])     # in the upper left
+    img, _ = render(poster, bg, Warp(H, (150, 200), None, "tps"))
+    truth = homography_map(H, 150, 200)
+    m = nm_core.load_matcher("sift-h")
+    near = truth + np.float32([4, -3])                       # where it was one frame ago
+    x0, y0, x1, y1 = search_window(near, 480, 640, 0.15)
+    assert x0 % 16 == 0 and y0 % 16 == 0 and (x1 - x0) * (y1 - y0) < 0.5 * 480 * 640
+    c = m.match(poster, img, init=near)
+    assert c.found and np.median(endpoint_error(c.map, truth)) < 0.5
+    far = truth + np.float32([380, 250])                     # the lower right: nothing there
+    assert not m.match(poster, img, init=far).found
+    assert m.match(poster, img).found
+    assert search_window(np.full((4, 4, 2), np.nan), 480, 640, 0.15) is None

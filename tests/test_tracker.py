@@ -59,3 +59,29 @@ def test_lost_frames_pass_through():
     states = [state(i, H, visible=i not in (5, 6)) for i, H in enumerate(truth)]
     out = run(states)
     assert [s.visible for s in out] == [s.visible for s in states]
+
+
+def test_the_tracker_follows_a_cut_and_a_marker_that_leaves_and_returns():
+    """sift-h tracking searches around the last position; when the marker jumps across the
+    frame (a cut) or leaves and comes back, it is found again by a full search."""
+    import nm_core
+    from nm_core.synth.flyingmarkers import render
+    from nm_core.synth.pool import _skimage_photos
+    from nm_core.synth.posters import make_poster
+    from nm_core.synth.warps import Warp
+    from markeredit.tracker import MarkerTracker
+
+    photos = _skimage_photos("test")
+    poster = make_poster(np.random.default_rng(5), 150, 200, list(photos))
+    bg = cv2.resize(photos[2], (640, 480), interpolation=cv2.INTER_AREA)
+    at = lambda x, y: np.array([[0.9, 0.05, x], [-0.05, 0.95, y], [0, 0, 1.0]])
+    poses = [at(40 + 3 * i, 50 + 2 * i) for i in range(3)] + [at(400, 300), at(404, 298), None, at(60, 60)]
+    tr = MarkerTracker(nm_core.load_matcher("sift-h"), poster, 30, shown=True)
+    for i, H in enumerate(poses):
+        frame = bg if H is None else render(poster, bg, Warp(H, (150, 200), None, "tps"))[0]
+        s = tr.update(frame)
+        assert s.visible == (H is not None), i
+        if H is not None:
+            err = np.abs(marker_corners(s.homography, 150, 200) - marker_corners(H, 150, 200)).max()
+            assert err < 1.5, (i, err)
+        assert s.reacquired == (i in (0, 3, 5, 6)), i
