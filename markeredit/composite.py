@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample
+from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample, sample_replicate
 from nm_core.synth.photometric import motion_blur
 
 from .occlusion import OcclusionMatte, channel_max
@@ -300,7 +300,9 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     f = apply_homography(state.homography, c)
     (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
     scale = np.sqrt(abs(ax * by - ay * bx))
-    col = sample(prefilter(layer.rgb, scale), p).astype(np.float32)
+    # colours read with the layer's edges replicated: the alpha and the feather fade the
+    # outline (black read from outside would darken it a second time: a dark fringe)
+    col = sample_replicate(prefilter(layer.rgb, scale), p).astype(np.float32)
     a = sample(layer.alpha.astype(np.float32), p)
     # Feather the outline: distance to the marker's border in frame pixels.
     border = np.minimum.reduce([p[..., 0] + 0.5, wm - 0.5 - p[..., 0], p[..., 1] + 0.5, hm - 0.5 - p[..., 1]])
@@ -313,7 +315,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     matte = None
     noise = 0.0
     if marker is not None and (relight or occlusion is not None or motion is not None or grain):
-        seen = sample(prefilter(marker, scale), p)   # uint8: the tone curve is a lookup
+        seen = sample_replicate(prefilter(marker, scale), p)   # uint8: the tone curve is a lookup
+        seen[~np.isfinite(p).all(-1)] = 0
         covered = (a > 0.99) & np.isfinite(p).all(-1)
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))

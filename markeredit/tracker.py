@@ -16,8 +16,9 @@ import cv2
 import numpy as np
 
 from nm_core import Correspondence
-from nm_core.geometry import apply_homography, pixel_grid
+from nm_core.geometry import apply_homography
 from nm_core.matchers import accepts_init
+from nm_core.polish import is_homography_map
 
 from .track import marker_corners
 
@@ -152,13 +153,6 @@ def track_many(items, trackers: list["MarkerTracker"], config: "TrackerConfig"):
     yield from aligned([sm.flush() for sm in sms])
 
 
-def _is_planar(c: Correspondence, tol: float = 0.01) -> bool:
-    """Whether the dense map is the homography's own (classical matchers), on a coarse grid."""
-    grid = pixel_grid(*c.map.shape[:2])[::8, ::8]
-    d = np.abs(apply_homography(c.homography, grid) - c.map[::8, ::8])
-    return bool(np.nanmax(d, initial=0.0) < tol)
-
-
 class MarkerTracker:
     """Follow one marker through frames given in order (forward or backward)."""
 
@@ -199,7 +193,7 @@ class MarkerTracker:
         self.prev = c
         hm, wm = self.marker.shape[:2]
         H, m = c.homography, c.map
-        if _is_planar(c):
+        if is_homography_map(c.map, c.homography):
             m = None  # nothing beyond the homography: compositing can skip the dense inversion
         step = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
         # confidence of 0.5 and below fades an insert out; 0.8 and above shows it fully

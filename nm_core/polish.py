@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from .correspondence import Correspondence
-from .geometry import fit_homography, inside, pixel_grid, resize_map, sample, sample_replicate
+from .geometry import apply_homography, fit_homography, inside, pixel_grid, resize_map, sample, sample_replicate
 from .matchers import accepts_init
 
 
@@ -39,6 +39,29 @@ def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
     return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0) if normalise else d
 
 
+def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float, degree: int = 3) -> np.ndarray:
+    """Smooth ``values`` ``(h, w, c)`` under ``weight`` ``(h, w)``: a global low-degree
+    polynomial surface fitted by weighted least squares, plus the weighted local average
+    (normalised convolution over ``sigma`` pixels) of what it leaves; ``(h, w, c)``.
+
+    Where the weight vanishes (an untextured corner, the border band) the answer is then the
+    surface, which carries a bend's shape into it, not the flat continuation a local
+    average alone gives."""
+    h, w, c = values.shape
+    ys, xs = np.mgrid[0:h:4, 0:w:4]
+    basis = lambda x, y: np.stack([x ** i * y ** j for i in range(degree + 1) for j in range(degree + 1 - i)], -1)
+    nx, ny = 2 * xs / max(w - 1, 1) - 1, 2 * ys / max(h - 1, 1) - 1
+    A = basis(nx, ny).reshape(-1, (degree + 1) * (degree + 2) // 2)
+    wt = np.sqrt(weight[ys, xs].reshape(-1, 1).astype(np.float64))
+    coef = np.linalg.lstsq(A * wt, values[ys, xs].reshape(-1, c) * wt, rcond=None)[0]
+    gx, gy = np.meshgrid(np.linspace(-1, 1, w), np.linspace(-1, 1, h))
+    surface = (basis(gx, gy) @ coef).astype(np.float32)
+    blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    wt = weight.astype(np.float32)
+    rest = blur((values - surface) * wt[..., None]).reshape(h, w, c) / (blur(wt)[..., None] + 1e-6)
+    return surface + rest
+
+
 def _to8(d: np.ndarray) -> np.ndarray:
     return np.clip(d * 40 + 128, 0, 255).astype(np.uint8)
 
@@ -50,9 +73,12 @@ def alignment_error(marker_detail: np.ndarray, image: np.ndarray, m: np.ndarray,
 
 
 def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray,
-               config: PolishConfig = PolishConfig()) -> np.ndarray:
+               config: PolishConfig = PolishConfig(), start: np.ndarray | None = None) -> np.ndarray:
     """The map ``m`` ``(Hm, Wm, 2)`` (marker -> image pixels) polished by optical flow over the
-    marker pixels ``valid`` ``(Hm, Wm)``; ``m`` itself where the polish does not help."""
+    marker pixels ``valid`` ``(Hm, Wm)``; ``m`` itself where the polish does not help.
+    start: another map ``(Hm, Wm, 2)`` to polish from where it aligns better than ``m`` (in a
+    video, the last frame's polished map: a homography fitted to a bend can be tens of pixels
+    off at the corners, further than flow reaches, while the bend moves little in a frame)."""
     hm, wm = marker.shape[:2]
     if valid.sum() < 64:
         return m
@@ -81,29 +107,49 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
     before = alignment_error(ref, image, ms, ok)
     texture = cv2.GaussianBlur(np.abs(cv2.Laplacian(cv2.GaussianBlur(ref, (0, 0), 1), cv2.CV_32F)), (0, 0), 2)
     sigma = config.smooth * float(np.hypot(h, w))
-    blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     grid = pixel_grid(h, w).astype(np.float32)
-    cur = ms
-    for k in range(config.passes):
+
+    def one_pass(cur: np.ndarray) -> np.ndarray:
         pulled = fine_detail(sample(image, cur))
         flow = dis.calc(_to8(ref), _to8(pulled), None)        # ref(x) ~ pulled(x + flow(x))
         q = grid + flow
         fit = np.abs(sample_replicate(pulled[..., None], q)[..., 0] - ref)
         wgt = texture * np.exp(-((fit / 0.5) ** 2)) * ok + 1e-6
-        step = sample_replicate(cur, q) - cur
-        step = blur(step * wgt[..., None]) / blur(wgt)[..., None]
-        cur = cur + step
-        # one pass tells whether there is anything to gain (a flat poster's exact fit: no)
-        if k == 0 and not alignment_error(ref, image, cur, ok) < config.accept * before:
-            return m
+        return cur + smooth_surface(sample_replicate(cur, q) - cur, wgt, sigma)
+
+    starts = [(m, ms)]
+    if start is not None:
+        ss = resize_map(np.nan_to_num(start, nan=-1e4), h, w)
+        if inside(ss, *image.shape[:2])[ok].all():
+            starts.append((start, ss))
+    # one pass from each start; the rest from the one that aligns best after it. One pass
+    # also tells whether there is anything to gain (a flat poster's exact fit: no).
+    tried = [(alignment_error(ref, image, c, ok), full, s0, c)
+             for full, s0 in starts for c in [one_pass(s0)]]
+    err, base, base_s, cur = min(tried, key=lambda t: t[0])
+    if not err < config.accept * before:
+        return m
+    for _ in range(config.passes - 1):
+        cur = one_pass(cur)
     if not alignment_error(ref, image, cur, ok) < config.accept * before:
         return m
     if float(np.linalg.norm(cur - ms, axis=-1)[ok].mean()) <= config.min_shift:
         return m
     # compose the smooth residual at full resolution: upsampling the residual (not the map)
     # keeps the border exact
-    return (m + resize_map(cur - ms, hm, wm)).astype(np.float32)
+    return (base + resize_map(cur - base_s, hm, wm)).astype(np.float32)
+
+
+def is_homography_map(m: np.ndarray, H: np.ndarray | None = None, tol: float = 0.01) -> bool:
+    """Whether a map ``(Hm, Wm, 2)`` is the homography ``H``'s (default: its own best fit),
+    to ``tol`` px on a coarse grid."""
+    H = fit_homography(m, robust=False, stride=8) if H is None else H
+    if H is None:
+        return False
+    grid = pixel_grid(*m.shape[:2])[::8, ::8]
+    d = np.abs(apply_homography(H, grid) - m[::8, ::8])
+    return bool(np.nanmax(d, initial=0.0) < tol)
 
 
 class PolishedMatcher:
@@ -112,16 +158,22 @@ class PolishedMatcher:
     def __init__(self, base, config: PolishConfig = PolishConfig()):
         self.base, self.config = base, config
         self.name = f"{base.name}+flow"
-        self.accepts_init = accepts_init(base)
+        self.base_init = accepts_init(base)
+        self.accepts_init = True     # the polish starts from it where it fits better
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
-        c = self.base.match(marker, image, init=init) if init is not None and self.accepts_init \
+        """As every matcher; ``init`` ``(Hm, Wm, 2)``: the last frame's map, handed to the base
+        matcher where it takes one, and a second start for the polish."""
+        c = self.base.match(marker, image, init=init) if init is not None and self.base_init \
             else self.base.match(marker, image)
         if c.homography is None:
             return c
         valid = (c.confidence >= 0.5) & np.isfinite(c.map).all(-1)
         start = np.nan_to_num(c.map, nan=-1e4)
-        m = polish_map(marker, image, start, valid, self.config)
+        # the last frame's map is a second start only where that frame needed the polish (a
+        # flat poster's frames are exact homographies: no second start, no extra cost)
+        again = init if init is not None and not is_homography_map(init) else None
+        m = polish_map(marker, image, start, valid, self.config, start=again)
         if m is start:
             return c
         m = np.where(np.isfinite(c.map), m, np.nan).astype(np.float32)

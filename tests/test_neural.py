@@ -56,14 +56,15 @@ def test_the_training_target_puts_each_marker_pixel_on_itself():
     from nm_core.train import flying_sample, perturbed_homography
 
     p = make_pair(ImagePool("builtin:test"), config_for("none", (240, 320), (120, 160)), 3, 1)
-    H0 = perturbed_homography(p.map, p.valid, np.random.default_rng(0), (4.0, 5.0, 6.0))
+    H0 = perturbed_homography(p.map, p.valid, np.random.default_rng(0), (10.0, 12.0, 14.0))
     s = flying_sample(p, H0, (64, 80))
     marker, rect = (s[k].permute(1, 2, 0).numpy() for k in ("marker", "rect"))
     target, valid = s["target"].permute(1, 2, 0).numpy(), s["valid"].numpy()
     assert valid.mean() > 0.5
     at_target = np.abs(sample(rect, target) - marker)[valid].mean()
     at_start = np.abs(rect - marker)[valid].mean()
-    assert at_target < 0.03 < at_start
+    # resampling alone leaves a few levels; a target that missed would read as badly as the start
+    assert at_target < 0.05 and at_target < 0.75 * at_start, (at_target, at_start)
 
 
 def test_bad_weights_are_clear_errors(tmp_path, pair):

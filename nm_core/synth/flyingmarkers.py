@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from ..geometry import inside, pixel_grid, sample
+from ..geometry import inside, pixel_grid, sample, sample_replicate
 from .photometric import PHOTOMETRIC, PhotometricConfig, add_occluders, apply_photometric
 from .pool import ImagePool
 from .warps import Warp, WarpConfig, random_warp
@@ -80,7 +80,9 @@ def render(marker: np.ndarray, background: np.ndarray, warp: Warp) -> tuple[np.n
     hm, wm = marker.shape[:2]
     inv = _inverse_dense(warp, H, W)
     alpha = sample(np.ones((hm, wm), np.float32), inv)
-    fg = sample(_prefilter(marker, warp), inv).astype(np.float32)
+    # colours with the edges replicated: alpha alone fades the outline (sampled with black
+    # outside, the outline would be darkened twice, and its 50% level pulled inwards)
+    fg = sample_replicate(_prefilter(marker, warp), inv).astype(np.float32)
     a = alpha[..., None]
     img = background.astype(np.float32) * (1 - a) + fg * a
     return np.clip(img + 0.5, 0, 255).astype(np.uint8), alpha
