@@ -169,12 +169,12 @@ class PolishedMatcher:
         if c.homography is None:
             return c
         valid = (c.confidence >= 0.5) & np.isfinite(c.map).all(-1)
-        start = np.nan_to_num(c.map, nan=-1e4)
+        m0 = np.nan_to_num(c.map, nan=-1e4)
         # the last frame's map is a second start only where that frame needed the polish (a
         # flat poster's frames are exact homographies: no second start, no extra cost)
         again = init if init is not None and not is_homography_map(init) else None
-        m = polish_map(marker, image, start, valid, self.config, start=again)
-        if m is start:
+        m = polish_map(marker, image, m0, valid, self.config, start=again)
+        if m is m0:
             return c
         m = np.where(np.isfinite(c.map), m, np.nan).astype(np.float32)
         # the homography of the surface the polished map describes: on a bend the base's fit

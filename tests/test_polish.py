@@ -61,3 +61,29 @@ def test_track_corners_of_a_bent_marker_come_from_its_map():
     err = np.abs(map_corners(c.map, c.homography) - marker_corners(H, HM, WM)).max()
     sift = load_matcher("sift-h").match(marker, image)
     assert err < 0.5 * np.abs(marker_corners(sift.homography, HM, WM) - marker_corners(H, HM, WM)).max()
+
+
+def test_a_bend_beyond_the_flow_s_reach_is_followed_from_the_last_frame():
+    """In a video the polish also starts from the last frame's map: a start far off at the
+    corners (the base's homography on a strong bend) is not what it ends with."""
+    marker, image, truth = _scene(bend=70.0)
+    far = homography_map(H, HM, WM)                           # the bend ignored: 70 px off
+    last = truth + np.float32([1.5, -1.0])                    # last frame: the poster moved
+    valid = np.ones((HM, WM), bool)
+    alone = polish_map(marker, image, far, valid)
+    both = polish_map(marker, image, far, valid, start=last)
+    assert _err(both, truth) < 0.1 and _err(alone, truth) > 1.0, (_err(both, truth), _err(alone, truth))
+
+
+def test_the_smoothing_carries_a_bend_into_an_untextured_corner():
+    """Where the flow has no weight (a flat corner of the poster), the smoothed residual
+    continues the bend's shape instead of flattening out."""
+    from nm_core.polish import smooth_surface
+
+    ys, xs = np.mgrid[0:120, 0:160].astype(np.float32)
+    bend = np.stack([0.002 * (xs - 80) ** 2, 0.001 * (ys - 20) * xs / 4], -1).astype(np.float32)
+    weight = np.ones((120, 160), np.float32)
+    weight[:40, :50] = 0                                      # the flat corner
+    out = smooth_surface(bend, weight, 6.0)
+    err = np.abs(out - bend)[:40, :50].max()
+    assert err < 0.3 * np.abs(bend[:40, :50] - bend[45, 55]).max(), err
