@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from .composite import Layer, composite, debug_frame, fit_ad, marker_motion
 from .occlusion import OcclusionMatte, is_grey
-from .track import FrameTrack, map_corners, marker_corners
+from .track import FrameTrack, marker_corners
 from .tracker import MarkerTracker, TrackerConfig, TrackState, track_many
 from .video import VideoError, atomic_video, probe, read_frames
 
@@ -78,9 +78,7 @@ def _record(state: TrackState, fps: float, marker_hw) -> FrameTrack:
     if not state.visible:
         return FrameTrack(state.index, state.index / fps, False, round(state.mean_confidence, 4), None, None)
     hm, wm = marker_hw
-    corners = map_corners(state.map, state.homography) if state.map is not None else None
-    if corners is None:
-        corners = marker_corners(state.homography, hm, wm)
+    corners = state.corners if state.corners is not None else marker_corners(state.homography, hm, wm)
     return FrameTrack(state.index, state.index / fps, True, round(state.mean_confidence, 4),
                       state.homography.tolist(), corners.round(3).tolist())
 

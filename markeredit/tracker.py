@@ -20,7 +20,8 @@ from nm_core.geometry import apply_homography
 from nm_core.matchers import accepts_init
 from nm_core.polish import is_homography_map
 
-from .track import marker_corners
+from .outline import Outline
+from .track import map_corners, marker_corners
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,7 @@ class TrackerConfig:
     reacquire_below: float = 0.4    # mean confidence under which a warm start is retried cold
     smooth_radius: int = 3          # frames before and after that a frame's corners are fitted to
     smooth_degree: int = 2          # degree of that fit: exact for constant acceleration
+    outline: bool = True            # measure the corners on the marker's outline (outline.py)
     fade_seconds: float = 0.2       # inserts fade in over this time after (re)acquisition
     smooth: bool = True
 
@@ -39,7 +41,9 @@ class TrackState:
 
     map ``(Hm, Wm, 2)`` and confidence ``(Hm, Wm)`` after smoothing; homography ``(3, 3)``
     (smoothed) or None; visible; alpha in [0, 1], the opacity an insert gets (fades);
-    mean_confidence over the visible pixels; reacquired: whether this frame started cold.
+    mean_confidence over the visible pixels; reacquired: whether this frame started cold;
+    corners ``(4, 2)``: the marker's outer corners in the frame (measured on its outline where
+    the frame shows it, see ``outline.py``; smoothed), or None (then the homography's).
     """
 
     index: int
@@ -50,6 +54,7 @@ class TrackState:
     alpha: float
     mean_confidence: float
     reacquired: bool
+    corners: np.ndarray | None = None
 
 
 def _fit_centre(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
@@ -94,7 +99,11 @@ class Smoother:
         D = cv2.getPerspectiveTransform(raw.astype(np.float32), smooth.astype(np.float32))
         H = D @ s.homography
         m = None if s.map is None else apply_homography(D, s.map).astype(np.float32)
-        return replace(s, homography=H / H[2, 2], map=m)
+        # the measured corners, smoothed over the same frames
+        measured = np.stack([(w.corners if w.corners is not None else c).reshape(-1)
+                             for w, c in zip(window[lo:hi + 1], corners[lo:hi + 1])])
+        return replace(s, homography=H / H[2, 2], map=m,
+                       corners=_fit_centre(t, measured, self.degree).reshape(4, 2))
 
     @staticmethod
     def _joined(a, b, later: TrackState) -> bool:
@@ -166,6 +175,7 @@ class MarkerTracker:
         self.prev: Correspondence | None = None
         self.alpha = 1.0 if shown else 0.0
         self.index = -1
+        self.outline = Outline(marker) if config.outline else None
 
     def _seen(self, c: Correspondence) -> tuple[bool, float]:
         vis = c.confidence >= 0.5
@@ -193,11 +203,21 @@ class MarkerTracker:
         self.prev = c
         hm, wm = self.marker.shape[:2]
         H, m = c.homography, c.map
-        if is_homography_map(c.map, c.homography):
+        planar = is_homography_map(c.map, c.homography)
+        if planar:
             m = None  # nothing beyond the homography: compositing can skip the dense inversion
+        # An exact homography's corners come from its fit to the whole marker, which the
+        # outline's few dozen points do not beat once smoothed over time; a bent marker's are
+        # extrapolated from the map's least certain part, and there the outline is better.
+        corners = marker_corners(H, hm, wm) if planar else map_corners(c.map, H)
+        if corners is None:
+            corners = marker_corners(H, hm, wm)
+        elif not planar and self.outline is not None:
+            corners = self.outline.corners(frame, c.map, corners)
         step = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
         # confidence of 0.5 and below fades an insert out; 0.8 and above shows it fully
         target = float(np.clip((mean - 0.5) / 0.3, 0.0, 1.0)) if mean < 0.8 else 1.0
         # the video's first frame starts at full strength: there is nothing to pop from
         self.alpha = target if self.index == 0 else min(target, self.alpha + step)
-        return TrackState(self.index, m, c.confidence, H / H[2, 2], True, self.alpha, mean, reacquired)
+        return TrackState(self.index, m, c.confidence, H / H[2, 2], True, self.alpha, mean, reacquired,
+                          corners)
