@@ -10,6 +10,7 @@ traded for flow noise.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -40,6 +41,15 @@ def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
     return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0) if normalise else d
 
 
+@functools.lru_cache(maxsize=8)
+def _surface_basis(h: int, w: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """The monomials ``x^i y^j`` (``i + j <= degree``, coordinates in [-1, 1]) on every 4th
+    pixel ``(n, k)`` and on every pixel ``(h * w, k)`` of an ``h x w`` grid (shared: read only)."""
+    gx, gy = np.meshgrid(np.linspace(-1, 1, w), np.linspace(-1, 1, h))
+    full = np.stack([gx ** i * gy ** j for i in range(degree + 1) for j in range(degree + 1 - i)], -1)
+    return full[::4, ::4].reshape(-1, full.shape[-1]), full.reshape(-1, full.shape[-1])
+
+
 def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float, degree: int = 3) -> np.ndarray:
     """Smooth ``values`` ``(h, w, c)`` under ``weight`` ``(h, w)``: a global low-degree
     polynomial surface fitted by weighted least squares, plus the weighted local average
@@ -49,14 +59,10 @@ def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float, degree:
     surface, which carries a bend's shape into it, not the flat continuation a local
     average alone gives."""
     h, w, c = values.shape
-    ys, xs = np.mgrid[0:h:4, 0:w:4]
-    basis = lambda x, y: np.stack([x ** i * y ** j for i in range(degree + 1) for j in range(degree + 1 - i)], -1)
-    nx, ny = 2 * xs / max(w - 1, 1) - 1, 2 * ys / max(h - 1, 1) - 1
-    A = basis(nx, ny).reshape(-1, (degree + 1) * (degree + 2) // 2)
-    wt = np.sqrt(weight[ys, xs].reshape(-1, 1).astype(np.float64))
-    coef = np.linalg.lstsq(A * wt, values[ys, xs].reshape(-1, c) * wt, rcond=None)[0]
-    gx, gy = np.meshgrid(np.linspace(-1, 1, w), np.linspace(-1, 1, h))
-    surface = (basis(gx, gy) @ coef).astype(np.float32)
+    A, B = _surface_basis(h, w, degree)
+    wt = np.sqrt(weight[::4, ::4].reshape(-1, 1).astype(np.float64))
+    coef = np.linalg.lstsq(A * wt, values[::4, ::4].reshape(-1, c) * wt, rcond=None)[0]
+    surface = (B @ coef).astype(np.float32).reshape(h, w, c)
     blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
     wt = weight.astype(np.float32)
     rest = blur((values - surface) * wt[..., None]).reshape(h, w, c) / (blur(wt)[..., None] + 1e-6)
