@@ -11,6 +11,7 @@ error is the twin's own camera noise (the videos' sigma of 2 levels, drawn afres
 """
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -41,18 +42,23 @@ def flicker(errors, masks) -> float:
 
 def main() -> None:
     root = Path(sys.argv[1] if len(sys.argv) > 1 else "data/video_bench")
-    print("| variant | insert | flicker (levels) | floor: camera noise only |")
+    # the run's own names of its inserts, in the order it wrote them: insert.mp4, insert_1.mp4, ...
+    # then the per-frame paste (baseline.mp4)
+    names: dict[str, list[str]] = {}
+    for r in json.loads((root / "results.json").read_text()):
+        names.setdefault(r["variant"], []).append(r["method"])
+    print("| variant | method | flicker (levels) | floor: camera noise only |")
     print("|---|---|---|---|")
     for d in sorted(p for p in root.iterdir() if (p / "twin.npy").is_file()):
         twin = np.load(d / "twin.npy", mmap_mode="r")
         masks = np.load(d / "mask.npy", mmap_mode="r")
         rng = np.random.default_rng(0)
         floor = flicker((rng.normal(0, 2.0, twin.shape[1:3]).astype(np.float32) for _ in range(len(twin))), masks)
-        for video in sorted(d.glob("insert*.mp4")) + [d / "baseline.mp4"]:
-            if not video.is_file():
-                continue
+        methods = names.get(d.name, [])
+        videos = [d / ("insert.mp4" if k == 0 else f"insert_{k}.mp4") for k in range(len(methods) - 1)]
+        for video, method in zip(videos + [d / "baseline.mp4"], methods):
             errs = (_luma(f) - _luma(twin[i]) for i, f in enumerate(read_frames(video)))
-            print(f"| {d.name} | {video.name} | {flicker(errs, masks):.2f} | {floor:.2f} |")
+            print(f"| {d.name} | {method} | {flicker(errs, masks):.2f} | {floor:.2f} |")
 
 
 if __name__ == "__main__":
