@@ -27,7 +27,6 @@ class PolishConfig:
     max_side: int = 320      # longer side of the working grid the flow is computed on
     smooth: float = 0.03     # smoothing of the residual, as a share of the working diagonal
     accept: float = 0.8      # kept only if the alignment error falls below this share of before
-    probe: float = 0.9       # ... and the first pass goes on only below this share (progress)
     min_shift: float = 0.75  # ... and it moves the map by more than this (image px, mean): below,
                              # the flow's own noise is as large as what it corrects
 
@@ -131,12 +130,11 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
         if inside(ss, *image.shape[:2])[ok].all():
             starts.append((start, ss))
     # one pass from each start; the rest from the one that aligns best after it. One pass
-    # also tells whether there is anything to gain (a flat poster's exact fit: no; a bend
-    # the flow follows: clear progress, if not yet all of it).
+    # also tells whether there is anything to gain (a flat poster's exact fit: no).
     tried = [(alignment_error(ref, image, c, ok), full, s0, c)
              for full, s0 in starts for c in [one_pass(s0)]]
     err, base, base_s, cur = min(tried, key=lambda t: t[0])
-    if not err < config.probe * before:
+    if not err < config.accept * before:
         return m
     for _ in range(config.passes - 1):
         cur = one_pass(cur)
