@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, sample, sample_replicate
+from nm_core.filters import wide_blur
 from nm_core.synth.photometric import motion_blur
 
 from .occlusion import OcclusionMatte, channel_max
@@ -105,27 +106,14 @@ def prefilter(img: np.ndarray, scale: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma) if sigma >= 0.05 else img
 
 
-def smooth(x: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian blur of ``x`` ``(h, w[, c])`` float32 over ``sigma`` pixels, edges replicated;
-    wide blurs run on an area-averaged copy (the result is smooth anyway), so their cost does
-    not grow with the picture (an 8K frame's poster)."""
-    f = int(sigma // 4)
-    if f < 2:
-        return cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    h, w = x.shape[:2]
-    small = cv2.resize(x, (max(1, -(-w // f)), max(1, -(-h // f))), interpolation=cv2.INTER_AREA)
-    small = cv2.GaussianBlur(small, (0, 0), sigma / f, borderType=cv2.BORDER_REPLICATE)
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR).reshape(x.shape)
-
-
 def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float) -> np.ndarray:
     """The light on the marker: the smooth per-channel ratio of the frame to the marker as
     printed, ``(h, w, 3)``. Normalised convolution over the covered pixels keeps the
     background out; the ratio is blurred over ``sigma`` pixels so that texture cancels and
     only shading and colour cast remain."""
     w = covered.astype(np.float32)[..., None]
-    num = smooth(frame_roi * w, sigma)
-    den = smooth(marker_roi * w, sigma)
+    num = wide_blur(frame_roi * w, sigma)
+    den = wide_blur(marker_roi * w, sigma)
     gain = (num + 1.0) / (den + 1.0)
     return np.clip(gain, 0.02, 4.0)
 

@@ -14,9 +14,10 @@ import cv2
 import numpy as np
 
 
-def pixel_grid(h: int, w: int, dtype=np.float64) -> np.ndarray:
-    """Coordinates of every pixel centre. Returns ``(h, w, 2)`` with ``[..., 0] = x``."""
-    ys, xs = np.mgrid[0:h, 0:w]
+def pixel_grid(h: int, w: int, dtype=np.float64, stride: int = 1) -> np.ndarray:
+    """Coordinates of every (``stride``-th) pixel centre of an ``h x w`` grid. Returns
+    ``(ceil(h / stride), ceil(w / stride), 2)`` with ``[..., 0] = x``."""
+    ys, xs = np.mgrid[0:h:stride, 0:w:stride]
     return np.stack([xs, ys], axis=-1).astype(dtype)
 
 
@@ -91,7 +92,7 @@ def fit_homography(m: np.ndarray, weight: np.ndarray | None = None, stride: int 
     m: ``(h, w, 2)`` map; weight: ``(h, w)`` confidence, pixels below 0.5 are ignored.
     Returns ``(3, 3)`` float64 or None when fewer than 8 usable pixels remain.
     """
-    grid = pixel_grid(*m.shape[:2])[::stride, ::stride].reshape(-1, 2)
+    grid = pixel_grid(*m.shape[:2], stride=stride).reshape(-1, 2)
     dst = m[::stride, ::stride].reshape(-1, 2).astype(np.float64)
     ok = np.isfinite(dst).all(axis=1)
     if weight is not None:

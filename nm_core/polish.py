@@ -10,13 +10,13 @@ traded for flow noise.
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .correspondence import Correspondence
+from .filters import wide_blur
 from .geometry import apply_homography, fit_homography, inside, pixel_grid, resize_map, sample, sample_replicate
 from .matchers import accepts_init
 
@@ -40,15 +40,6 @@ def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
     return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0) if normalise else d
 
 
-@functools.lru_cache(maxsize=8)
-def _surface_basis(h: int, w: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """The monomials ``x^i y^j`` (``i + j <= degree``, coordinates in [-1, 1]) on every 4th
-    pixel ``(n, k)`` and on every pixel ``(h * w, k)`` of an ``h x w`` grid (shared: read only)."""
-    gx, gy = np.meshgrid(np.linspace(-1, 1, w), np.linspace(-1, 1, h))
-    full = np.stack([gx ** i * gy ** j for i in range(degree + 1) for j in range(degree + 1 - i)], -1)
-    return full[::4, ::4].reshape(-1, full.shape[-1]), full.reshape(-1, full.shape[-1])
-
-
 def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float, degree: int = 3) -> np.ndarray:
     """Smooth ``values`` ``(h, w, c)`` under ``weight`` ``(h, w)``: a global low-degree
     polynomial surface fitted by weighted least squares, plus the weighted local average
@@ -58,13 +49,21 @@ def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float, degree:
     surface, which carries a bend's shape into it, not the flat continuation a local
     average alone gives."""
     h, w, c = values.shape
-    A, B = _surface_basis(h, w, degree)
+    # the monomials x^i y^j (i + j <= degree, coordinates in [-1, 1]) are outer products of
+    # powers of x and of y: fitted on every 4th pixel, evaluated everywhere as Y C X^T
+    powers = lambda n: np.linspace(-1, 1, n)[:, None] ** np.arange(degree + 1)[None, :]
+    X, Y = powers(w), powers(h)
+    terms = [(i, j) for i in range(degree + 1) for j in range(degree + 1 - i)]
+    A = np.stack([np.outer(Y[::4, j], X[::4, i]).reshape(-1) for i, j in terms], 1)
     wt = np.sqrt(weight[::4, ::4].reshape(-1, 1).astype(np.float64))
     coef = np.linalg.lstsq(A * wt, values[::4, ::4].reshape(-1, c) * wt, rcond=None)[0]
-    surface = (B @ coef).astype(np.float32).reshape(h, w, c)
-    blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    C = np.zeros((c, degree + 1, degree + 1))
+    for k, (i, j) in enumerate(terms):
+        C[:, j, i] = coef[k]
+    surface = np.stack([Y @ C[k] @ X.T for k in range(c)], -1).astype(np.float32)
     wt = weight.astype(np.float32)
-    rest = blur((values - surface) * wt[..., None]).reshape(h, w, c) / (blur(wt)[..., None] + 1e-6)
+    rest = wide_blur((values - surface) * wt[..., None], sigma).reshape(h, w, c) \
+        / (wide_blur(wt, sigma)[..., None] + 1e-6)
     return surface + rest
 
 
@@ -153,7 +152,7 @@ def is_homography_map(m: np.ndarray, H: np.ndarray | None = None, tol: float = 0
     H = fit_homography(m, robust=False, stride=8) if H is None else H
     if H is None:
         return False
-    grid = pixel_grid(*m.shape[:2])[::8, ::8]
+    grid = pixel_grid(*m.shape[:2], stride=8)
     d = np.abs(apply_homography(H, grid) - m[::8, ::8])
     return bool(np.nanmax(d, initial=0.0) < tol)
 
