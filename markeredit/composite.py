@@ -304,8 +304,9 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     noise = 0.0
     if marker is not None and (relight or occlusion is not None or motion is not None or grain):
         seen = sample_replicate(prefilter(marker, scale), p)   # uint8: the tone curve is a lookup
-        seen[~np.isfinite(p).all(-1)] = 0
-        covered = (a > 0.99) & np.isfinite(p).all(-1)
+        on = np.isfinite(p).all(-1)
+        seen[~on] = 0
+        covered = (a > 0.99) & on
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
             # The gain alone finds what is plainly not the marker; the light, tone curve and
