@@ -8,7 +8,7 @@ import contextlib
 import itertools
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from collections.abc import Iterator, Sequence
 
@@ -241,7 +241,9 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
         raise ValueError(f"give one ad per marker ({len(markers)} markers, {len(ads)} ads)")
     info = probe(video)
     layers = [fit_ad(ad, *m.shape[:2], fit) for m, ad in zip(markers, ads)]
-    trackers = [MarkerTracker(matcher, m, info.fps, config) for m in markers]
+    # composited through the map and homography: the corners measured on the outline are
+    # for track files only, and would cost every bent frame a few ms here
+    trackers = [MarkerTracker(matcher, m, info.fps, replace(config, outline=False)) for m in markers]
     occs = [OcclusionMatte(m.shape[:2], grey=is_grey(m)) if occlusion else None for m in markers]
     seen, n = [0] * len(markers), 0
     last: list[TrackState | None] = [None] * len(markers)
@@ -378,7 +380,8 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
             maps = [stack.enter_context(DiskArray(Path(tmp) / f"maps{k}.raw", (*m.shape[:2], 2), np.float32))
                     for k, m in enumerate(markers)]
             dense = np.zeros((keyframe, K), bool)
-            trackers = [MarkerTracker(matcher, m, info.fps, config, shown=True) for m in markers]
+            trackers = [MarkerTracker(matcher, m, info.fps, replace(config, outline=False), shown=True)
+                        for m in markers]
             for t in trackers:
                 t.update(key)
             items = ((i, before[i]) for i in range(keyframe - 1, -1, -1))
@@ -391,8 +394,9 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
                     back_states[i].append(TrackState(i, None, None, s.homography, s.visible, s.alpha,
                                                      s.mean_confidence, s.reacquired))
                 bar.update(1)
-        # Forward, encoding every frame in order.
-        trackers = [MarkerTracker(matcher, m, info.fps, config, shown=True) for m in markers]
+        # Forward, encoding every frame in order (no outline corners: see insert_ad).
+        trackers = [MarkerTracker(matcher, m, info.fps, replace(config, outline=False), shown=True)
+                    for m in markers]
         occs = [OcclusionMatte(m.shape[:2], grey=is_grey(m)) if occlusion else None for m in markers]
         seen, n = [0] * K, 0
         last: list[TrackState | None] = [None] * K
