@@ -2,11 +2,12 @@
 
 The image is pulled back onto the marker along the map; DIS optical flow (OpenCV) between the
 marker's fine detail and the pulled-back image's gives what misalignment is left (a bend that a
-homography cannot follow, a pixel of drift). The flow is smoothed by normalised convolution
-weighted by texture and by how well it explains the image (flow is only trustworthy where
-there is detail, and not under an occluder), and composed with the map. The polish is kept only
-where it aligns the fine detail clearly better, so an exact homography on a flat poster is not
-traded for flow noise.
+homography cannot follow, a pixel of drift). The flow is smoothed, weighted by texture and by
+how well it explains the image (flow is only trustworthy where there is detail, and not under an
+occluder): a global cubic surface plus the local average of what it leaves, so a bend carries on
+into untextured parts. It is composed with the map. In a video the last frame's polished map is
+a second start. The polish is kept only where it aligns the fine detail clearly better, so an
+exact homography on a flat poster is not traded for flow noise.
 """
 from __future__ import annotations
 
