@@ -1,12 +1,13 @@
 """The temporal model: warm starts, re-acquisition, smoothing without lag, fading.
 
-Each frame starts from the previous frame's correspondence when the matcher accepts a
-start (the neural ones do) and the marker was visible; when confidence falls (the marker
+Each frame starts from the previous frame's correspondence when the marker was visible (the
+network refines it, SIFT searches a window around it, the polish may start from it); when confidence falls (the marker
 leaves and re-enters, a cut) the tracker re-acquires from scratch. The tracker's raw states
 are then smoothed by ``Smoother``: fixed-lag Savitzky-Golay smoothing of the four corners,
 which does not lag behind motion because the fit is centred (the output is a few frames
 behind the input, the content is not). The smoothing is applied to the dense map as the
-homography that moves the raw corners to the smoothed ones, so bends survive it.
+homography that moves the raw corners to the smoothed ones, so bends survive it; a bent
+marker's corners, measured on its outline (``outline.py``), are smoothed alongside.
 """
 from __future__ import annotations
 
