@@ -65,3 +65,16 @@ def test_nan_points_sample_border():
     img = np.full((5, 5), 200, np.uint8)
     m = np.full((2, 2, 2), np.nan, np.float32)
     assert (sample(img, m) == 0).all()
+
+
+def test_homography_map_is_apply_homography_on_the_grid_points_at_infinity_included():
+    from nm_core.geometry import apply_homography, homography_map, pixel_grid
+
+    H = np.array([[0.9, 0.1, 30.0], [0.05, 1.1, -20.0], [0.002, 0.0, 1.0]])
+    H[2] = [-0.01, 0.0, 1.0]                 # the line x = 100 goes to infinity
+    want = apply_homography(H, pixel_grid(40, 150)).astype(np.float32)
+    got = homography_map(H, 40, 150)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    assert np.isnan(got[:, 100]).all()
+    np.testing.assert_allclose(got[~np.isnan(got)], want[~np.isnan(want)], rtol=1e-6, atol=1e-5)
+    np.testing.assert_array_equal(pixel_grid(40, 150, stride=8), pixel_grid(40, 150)[::8, ::8])
