@@ -68,10 +68,7 @@ def test_nan_points_sample_border():
 
 
 def test_homography_map_is_apply_homography_on_the_grid_points_at_infinity_included():
-    from nm_core.geometry import apply_homography, homography_map, pixel_grid
-
-    H = np.array([[0.9, 0.1, 30.0], [0.05, 1.1, -20.0], [0.002, 0.0, 1.0]])
-    H[2] = [-0.01, 0.0, 1.0]                 # the line x = 100 goes to infinity
+    H = np.array([[0.9, 0.1, 30.0], [0.05, 1.1, -20.0], [-0.01, 0.0, 1.0]])   # x = 100: at infinity
     want = apply_homography(H, pixel_grid(40, 150)).astype(np.float32)
     got = homography_map(H, 40, 150)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
