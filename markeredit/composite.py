@@ -69,11 +69,12 @@ def _roi(m: np.ndarray | None, homography: np.ndarray, hm: int, wm: int, H: int,
 
 
 def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple[int, int],
-                  planar: bool, pad: int = 4) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+                  planar: bool, pad: int = 4, outside: float = 0.0) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
     """For the frame pixels the marker covers: their marker coordinates.
 
     Returns ``(roi, coords (y1-y0, x1-x0, 2))`` with NaN where the marker is absent, or None.
-    planar: use the homography only, ignoring the dense map's bends.
+    planar: use the homography only, ignoring the dense map's bends. outside: also the pixels
+    up to this many marker pixels (at most 1) beyond the outline, which it partly covers.
     """
     hm, wm = marker_hw
     H, W = frame_hw
@@ -85,12 +86,12 @@ def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple
     if planar:
         q = pixel_grid(y1 - y0, x1 - x0) + [x0, y0]
         p = apply_homography(np.linalg.inv(state.homography), q).astype(np.float32)
-        p[~inside(p, hm, wm)] = np.nan
+        p[~inside(p + outside, hm + 2 * outside, wm + 2 * outside)] = np.nan
     else:
         # Shift the map into the ROI's frame so that only the ROI is inverted.
         shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
         p = invert_map(state.map - np.float32([x0, y0]), (y1 - y0, x1 - x0),
-                       init_h=shift @ state.homography)
+                       init_h=shift @ state.homography, outside=outside)
     return roi, p
 
 
@@ -279,32 +280,35 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         return frame
     hm, wm = layer.alpha.shape
     pad = 4 + int(np.ceil(np.hypot(*motion))) if motion is not None else 4
-    got = marker_coords(state, (hm, wm), frame.shape[:2], planar, pad)
+    # the pixels the outline crosses, inside and out, are what an anti-aliased edge is made of
+    got = marker_coords(state, (hm, wm), frame.shape[:2], planar, pad, outside=1.0)
     if got is None:
         return frame
     (x0, y0, x1, y1), p = got
+    on = np.isfinite(p).all(-1)
     # marker pixels per frame pixel, from the homography at the marker's centre
     c = np.array([[wm / 2, hm / 2], [wm / 2 + 1, hm / 2], [wm / 2, hm / 2 + 1]])
     f = apply_homography(state.homography, c)
     (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
     scale = np.sqrt(abs(ax * by - ay * bx))
-    # colours read with the layer's edges replicated: the alpha and the feather fade the
+    # colours (and alpha) read with the layer's edges replicated: the feather alone fades the
     # outline (black read from outside would darken it a second time: a dark fringe)
     col = sample_replicate(prefilter(layer.rgb, scale), p).astype(np.float32)
-    a = sample(layer.alpha.astype(np.float32), p)
-    # Feather the outline: distance to the marker's border in frame pixels.
+    a = np.where(on, sample_replicate(layer.alpha.astype(np.float32), p), 0.0)
+    # The outline's coverage of each pixel: the signed distance to it in frame pixels, 1/2 on
+    # the outline itself, over about edge_px pixels (a box filter's coverage for 1).
     border = np.minimum.reduce([p[..., 0] + 0.5, wm - 0.5 - p[..., 0], p[..., 1] + 0.5, hm - 0.5 - p[..., 1]])
-    feather = np.clip(np.nan_to_num(border, nan=0.0) * scale / max(edge_px, 1e-6), 0, 1)
+    feather = np.clip(0.5 + np.nan_to_num(border, nan=-1e6) * scale / max(edge_px, 1e-6), 0, 1)
     a = a * feather
     if state.confidence is not None and state.map is not None and not planar:
-        a = a * np.clip(sample(state.confidence.astype(np.float32), p) * 2 - 0.5, 0, 1)
+        conf = np.where(on, sample_replicate(state.confidence.astype(np.float32), p), 0.0)
+        a = a * np.clip(conf * 2 - 0.5, 0, 1)
     out = frame.copy()
     roi = out[y0:y1, x0:x1].astype(np.float32)
-    matte = None
+    matte, expected = None, None
     noise = 0.0
     if marker is not None and (relight or occlusion is not None or motion is not None or grain):
         seen = sample_replicate(prefilter(marker, scale), p)   # uint8: the tone curve is a lookup
-        on = np.isfinite(p).all(-1)
         seen[~on] = 0
         covered = (a > 0.99) & on
         if covered.any():
@@ -327,7 +331,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     light = Light(motion_blur(light.gain, L, angle), light.tone)
                     a = ab
             if occlusion is not None:
-                matte = occlusion((x0, y0, x1, y1), roi, expected, p)
+                # judged on the marker itself: the pixels beyond its outline are half background
+                matte = occlusion((x0, y0, x1, y1), roi, expected, np.where((border >= 0)[..., None], p, np.nan))
             if relight:
                 col = light(col)
             if grain:
@@ -340,7 +345,14 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         rng = np.random.default_rng([state.index, x0, y0])
         col = col + rng.normal(0, noise, col.shape).astype(np.float32)
     a = (a * state.alpha)[..., None]
-    out[y0:y1, x0:x1] = np.clip(roi * (1 - a) + col * a + 0.5, 0, 255).astype(np.uint8)
+    blend = roi * (1 - a) + col * a
+    if expected is not None:
+        # Where the outline covers a pixel partly, the frame there is part marker, part
+        # background: replace the marker's part (the relit marker it shows) by the layer's,
+        # so no rim of the marker is left around the insert.
+        band = on & (feather < 1)
+        blend[band] = (roi + a * (col - expected))[band]
+    out[y0:y1, x0:x1] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
     return out
 
 

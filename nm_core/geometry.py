@@ -123,14 +123,15 @@ def map_jacobian(m: np.ndarray) -> np.ndarray:
 
 
 def invert_map(m: np.ndarray, shape: tuple[int, int], init_h: np.ndarray | None = None,
-               iters: int = 8, tol: float = 0.5) -> np.ndarray:
+               iters: int = 8, tol: float = 0.5, outside: float = 0.0) -> np.ndarray:
     """Invert a marker->image map into an image->marker map by Newton's method.
 
     m: ``(hm, wm, 2)`` map, smooth and locally invertible where finite.
     shape: ``(H, W)`` of the image. init_h: ``(3, 3)`` marker->image homography for the
     starting guess (fitted from ``m`` when None).
     Returns ``(H, W, 2)`` float32 marker coordinates; NaN where no marker point lands
-    within ``tol`` pixels.
+    within ``tol`` pixels. outside: also keep points up to this many marker pixels (at most 1)
+    beyond the marker's outline (the map extended linearly), for an anti-aliased edge.
     """
     hm, wm = m.shape[:2]
     H, W = shape
@@ -158,7 +159,7 @@ def invert_map(m: np.ndarray, shape: tuple[int, int], init_h: np.ndarray | None 
         p = p + step
     f = sample_replicate(mp, p + 1)
     err = np.linalg.norm(f - q, axis=-1)
-    ok = np.isfinite(err) & (err < tol) & inside(p, hm, wm)
+    ok = np.isfinite(err) & (err < tol) & inside(p + outside, hm + 2 * outside, wm + 2 * outside)
     out[ok] = p[ok]
     return out
 

@@ -74,3 +74,28 @@ def test_a_grey_marker_is_judged_by_luma_not_by_colour():
     p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
     run = lambda g: OcclusionMatte((120, 160), grey=g)((0, 0, 160, 120), frame, grey.astype(np.float32), p)
     assert run(True).mean() < 0.01 and run(False).mean() > 0.5
+
+
+def test_no_rim_of_the_marker_is_left_round_the_insert():
+    """The outline crosses pixels that are part marker, part background: the insert must
+    replace the marker's part there too, so the result matches the ad filmed in its place."""
+    import cv2
+
+    from nm_core.synth.flyingmarkers import render
+    from nm_core.synth.warps import Warp
+
+    marker = np.full((120, 160, 3), (150, 40, 200), np.uint8)      # a purple print
+    marker[20:100, 20:140] = make_poster(np.random.default_rng(5), 80, 120)
+    ad = np.full((120, 160, 3), (230, 200, 60), np.uint8)
+    H = np.array([[1.05, 0.12, 60.3], [-0.08, 0.97, 41.7], [2e-4, 1e-4, 1.0]])
+    bg = np.full((240, 320, 3), (30, 60, 120), np.uint8)
+    frame, alpha = render(marker, bg, Warp(H, (120, 160)))
+    twin, _ = render(ad, bg, Warp(H, (120, 160)))
+    out = composite(frame, Layer(ad, np.ones((120, 160), np.float32)), _state(H), marker=marker)
+    rim = (alpha > 0.02) & (alpha < 0.98)
+    assert rim.sum() > 400
+    err = np.abs(out.astype(float) - twin)[rim].max(-1)
+    assert err.mean() < 6 and np.percentile(err, 95) < 16, (err.mean(), np.percentile(err, 95))
+    # the whole poster is replaced: nothing purple within two pixels of the outline
+    near = cv2.dilate(rim.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert np.abs(out.astype(float) - twin)[near].max(-1).mean() < 6
