@@ -10,7 +10,8 @@ Then runs `markeredit insert-ad` (also with `--relight off` on the lighting vari
 per-frame SIFT+H paste (what an OpenCV user would write) run on the same videos:
 
   PSNR against the twin over the poster region (luma and RGB; mean over frames and the worst
-  frame), PSNR inside the occluders' area, corner RMSE of the track, jitter (RMS of the
+  frame), PSNR inside the occluders' area, PSNR at the outline (RGB, the pixels within about a
+  pixel of it, inside and out, where an insert's edge is made), corner RMSE of the track, jitter (RMS of the
   second difference of the corner error over time), lost frames while the poster is in view,
   and frames per second.
 
@@ -169,6 +170,7 @@ def score(out_video: Path, folder: Path, track_corners: np.ndarray | None, visib
     y = lambda im: cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY)
     p_rgb, p_y = [], []
     occ_se, occ_n = 0.0, 0
+    rim_se, rim_n = 0.0, 0
     grain, grain_twin = [], []
     hp = lambda im: (lambda g: g - cv2.GaussianBlur(g, (0, 0), 1.5))(y(im).astype(np.float32))
     for i, f in enumerate(read_frames(out_video)):
@@ -182,9 +184,15 @@ def score(out_video: Path, folder: Path, track_corners: np.ndarray | None, visib
         o = inner(occ[i])
         occ_se += float(((f.astype(np.float64) - twin[i])[o] ** 2).sum())
         occ_n += int(o.sum()) * 3
+        # the outline: the pixels within about a pixel of it, inside and out
+        k = np.ones((3, 3), np.uint8)
+        rim = cv2.dilate(masks[i].astype(np.uint8), k).astype(bool) & ~inner(masks[i]) & ~occ[i]
+        rim_se += float(((f.astype(np.float64) - twin[i])[rim] ** 2).sum())
+        rim_n += int(rim.sum()) * 3
     res = {"psnr_rgb": float(np.mean(p_rgb)), "psnr_luma": float(np.mean(p_y)),
            "psnr_luma_worst": float(np.min(p_y)), "fps": len(p_rgb) / seconds,
            "psnr_occluder": 10 * np.log10(255 ** 2 / max(occ_se / occ_n, 1e-12)) if occ_n else float("nan"),
+           "psnr_outline": 10 * np.log10(255 ** 2 / max(rim_se / rim_n, 1e-12)) if rim_n else float("nan"),
            "noise": float(np.mean(grain)), "noise_twin": float(np.mean(grain_twin))}
     if track_corners is not None:
         err = track_corners - truth                                # (n, 4, 2)
@@ -266,13 +274,13 @@ def main() -> None:
         rb["track_fps"] = float("nan")
         rows.append((v.name, "per-frame SIFT+H paste", rb))
     print(f"{args.frames} frames per variant, {W}x{H}; PSNR over the poster region against the twin")
-    print("| variant | method | PSNR luma | worst frame | PSNR RGB | PSNR in occluders | corner RMSE (px) "
-          "| jitter (px) | lost frames | noise / twin's | fps insert-ad | fps track |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| variant | method | PSNR luma | worst frame | PSNR RGB | PSNR in occluders | PSNR at the outline "
+          "| corner RMSE (px) | jitter (px) | lost frames | noise / twin's | fps insert-ad | fps track |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, meth, r in rows:
         occ = f"{r['psnr_occluder']:.2f}" if np.isfinite(r["psnr_occluder"]) else "-"
         print(f"| {name} | {meth} | {r['psnr_luma']:.2f} | {r['psnr_luma_worst']:.2f} | {r['psnr_rgb']:.2f} | {occ} "
-              f"| {r['corner_rmse']:.3f} | {r['jitter']:.3f} | {r['lost']} | {r['noise']:.2f} / {r['noise_twin']:.2f} "
+              f"| {r['psnr_outline']:.2f} | {r['corner_rmse']:.3f} | {r['jitter']:.3f} | {r['lost']} | {r['noise']:.2f} / {r['noise_twin']:.2f} "
               f"| {r['fps']:.1f} | {r['track_fps']:.1f} |")
     (out / "results.json").write_text(json.dumps([{"variant": a, "method": b, **c} for a, b, c in rows], indent=1))
 
