@@ -348,3 +348,33 @@ def test_an_occluder_stays_in_front_of_the_ad(clip, tmp_path):
            for mode, o in insert_on_and_off(clip, tmp_path / "photo.png", tmp_path, "--occlusion").items()}
     assert err["on"][0] < 5 and err["off"][0] > 30, err       # the occluder kept, or painted over
     assert err["on"][1] < 6, err                               # the ad still shows around it
+
+
+def test_a_propagated_edit_darkens_with_the_surface_under_it(clip, tmp_path):
+    """The lights go down to 40% after frame 5: a white mark drawn on frame 2 is carried into
+    the dark frames as the surface shows it there, dim, not pasted at full white."""
+    from markeredit.video import VideoWriter, read_frames
+
+    marker = load_image(clip / "marker.png")
+    video = tmp_path / "dim.mp4"
+    w = VideoWriter(video, 320, 240, 10, crf=8)
+    for t in range(12):
+        f = render(marker, BG, t).astype(np.float32) * (0.4 if t > 5 else 1.0)
+        w.write(np.clip(f + 0.5, 0, 255).astype(np.uint8))
+    w.close()
+    key = 2
+    edit = next(f for i, f in enumerate(read_frames(video)) if i == key).copy()
+    px, py = np.round(marker_corners_point(shifted(key), 150, 100)).astype(int)
+    cv2.circle(edit, (px, py), 7, (255, 255, 255), -1)
+    save_image(tmp_path / "edit.png", edit)
+    out = tmp_path / "prop.mp4"
+    r = run_cli("markeredit", "propagate", video, "--marker", tmp_path / "edit.png",
+                "--keyframe", key, "-o", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    for t, frame in enumerate(read_frames(out)):
+        x, y = np.round(marker_corners_point(shifted(t), 150, 100)).astype(int)
+        level = float(frame[y - 2:y + 3, x - 2:x + 3].mean())
+        if t > 5:
+            assert 255 * 0.4 * 0.75 < level < 255 * 0.4 * 1.3, (t, level)
+        else:
+            assert level > 220, (t, level)
