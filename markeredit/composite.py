@@ -218,8 +218,7 @@ def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.nd
     curved = Light(gain, tone)
     if curve:
         return curved
-    err = lambda L: float(np.median(np.abs(f_s[0] - L.gain[ys, xs] * (m_s[0] if L.tone is None
-                                                                       else apply_tone(m_s[0], L.tone)))))
+    err = lambda L: float(np.median(np.abs(f_s[0] - Light(L.gain[ys, xs], L.tone)(m_s[0]))))
     return curved if err(curved) < margin * err(linear) else linear
 
 
