@@ -345,6 +345,7 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
     info = probe(video)
     if not 0 <= keyframe < info.frames:
         raise VideoError(f"{video}: keyframe {keyframe} is outside its {info.frames} frames")
+    tracking = replace(config, outline=False)     # no outline corners: see insert_ad
     regions = list(regions or [None] * len(edits))
     if len(regions) != len(edits) or not edits:
         raise ValueError(f"give one region per edit, or none ({len(edits)} edits, {len(regions)} regions)")
@@ -380,8 +381,7 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
             maps = [stack.enter_context(DiskArray(Path(tmp) / f"maps{k}.raw", (*m.shape[:2], 2), np.float32))
                     for k, m in enumerate(markers)]
             dense = np.zeros((keyframe, K), bool)
-            trackers = [MarkerTracker(matcher, m, info.fps, replace(config, outline=False), shown=True)
-                        for m in markers]
+            trackers = [MarkerTracker(matcher, m, info.fps, tracking, shown=True) for m in markers]
             for t in trackers:
                 t.update(key)
             items = ((i, before[i]) for i in range(keyframe - 1, -1, -1))
@@ -394,9 +394,8 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
                     back_states[i].append(TrackState(i, None, None, s.homography, s.visible, s.alpha,
                                                      s.mean_confidence, s.reacquired))
                 bar.update(1)
-        # Forward, encoding every frame in order (no outline corners: see insert_ad).
-        trackers = [MarkerTracker(matcher, m, info.fps, replace(config, outline=False), shown=True)
-                    for m in markers]
+        # Forward, encoding every frame in order.
+        trackers = [MarkerTracker(matcher, m, info.fps, tracking, shown=True) for m in markers]
         occs = [OcclusionMatte(m.shape[:2], grey=is_grey(m)) if occlusion else None for m in markers]
         seen, n = [0] * K, 0
         last: list[TrackState | None] = [None] * K
