@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from .correspondence import Correspondence
-from .geometry import homography_map, inside
+from .geometry import homography_map, inside, is_plausible_homography, apply_homography
 
 
 @dataclass(frozen=True)
@@ -21,6 +21,10 @@ class KeypointConfig:
     ransac_thresh: float = 3.0      # MAGSAC inlier threshold, pixels
     min_matches: int = 4            # below this the matcher gives up
     min_inliers: int = 8            # a homography from fewer inliers is nearly always wrong
+    refits: int = 3                 # fits tried: one that cannot show the marker is set aside
+                                    # with its inliers, and the rest fitted again
+    guide_radius: float = 5.0       # guided matching: image keypoints this close (px) to where
+                                    # the first fit puts a marker keypoint compete for it (0: off)
     max_pixels: int = 8_500_000     # larger pictures (beyond 4K UHD) are detected on a reduced copy
     search_margin: float = 0.15     # with a hint (last frame's map), keypoints are detected only
                                     # this share of the marker's extent (+ 32 px) around it
@@ -55,6 +59,67 @@ def search_window(hint: np.ndarray, height: int, width: int, margin: float,
     if x1 - x0 < 32 or y1 - y0 < 32 or (x1 - x0) * (y1 - y0) > 0.8 * width * height:
         return None
     return int(x0), int(y0), int(x1), int(y1)
+
+
+def _near_pairs(q: np.ndarray, k: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs ``(i, j)`` with ``|q_i - k_j| < radius``, for points ``q`` ``(N, 2)``
+    (NaN rows match nothing) and ``k`` ``(M, 2)``: ``k`` is bucketed into cells of side
+    ``radius`` and each ``q_i`` looks only at the 3 x 3 cells round its own."""
+    ok = np.isfinite(q).all(1)
+    qi = np.flatnonzero(ok)
+    lo = np.minimum(k.min(0), 0.0) if len(k) else np.zeros(2)
+    cell_k = np.floor((k - lo) / radius).astype(np.int64)
+    cell_q = np.floor((q[qi] - lo) / radius).astype(np.int64)
+    ncol = int(cell_k[:, 0].max(initial=0)) + 3
+    key_k = cell_k[:, 1] * ncol + cell_k[:, 0]
+    order = np.argsort(key_k, kind="stable")
+    sorted_keys = key_k[order]
+    rows, cols = [], []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            cx, cy = cell_q[:, 0] + dx, cell_q[:, 1] + dy
+            inb = (cx >= 0) & (cx < ncol) & (cy >= 0)
+            key = np.where(inb, cy * ncol + cx, -1)
+            a = np.searchsorted(sorted_keys, key, "left")
+            b = np.where(inb, np.searchsorted(sorted_keys, key, "right"), a)
+            n = b - a
+            r = np.repeat(qi, n)
+            # the j-th candidate of each query: its run's start plus its place in the run
+            run = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+            rows.append(r)
+            cols.append(order[np.repeat(a, n) + run])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    close = ((q[rows] - k[cols]) ** 2).sum(1) < radius * radius
+    return rows[close], cols[close]
+
+
+def guided_matches(k1: np.ndarray, d1: np.ndarray, k2: np.ndarray, d2: np.ndarray, H: np.ndarray,
+                   radius: float, ratio: float, limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Matches between keypoints ``k1`` ``(N, 2)`` and ``k2`` ``(M, 2)`` guided by the homography
+    ``H`` ``(3, 3)``: each ``k1`` point takes the descriptor-nearest of the ``k2`` points within
+    ``radius`` px of where ``H`` puts it, when that is nearer than ``ratio`` times the second
+    there and no farther than ``limit`` ``(N,)`` (its second-nearest descriptor anywhere: a
+    lone candidate must still be one of the two best). Descriptors ``d1`` ``(N, D)``, ``d2``
+    ``(M, D)``: float (L2) or packed bits uint8 (Hamming). Returns the matched points
+    ``(src (n, 2), dst (n, 2))``.
+
+    The global ratio test drops a match whenever the marker repeats a detail anywhere; near
+    its predicted place the repeat is usually absent, so the inliers come to cover the whole
+    marker, not only its most distinctive part, and the far side of the fit stops drifting."""
+    rows, cols = _near_pairs(apply_homography(H, k1), k2, radius)
+    if len(rows) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    if d1.dtype == np.uint8:
+        dist = np.unpackbits(d1[rows] ^ d2[cols], axis=1).sum(1).astype(np.float64)
+    else:
+        dist = np.linalg.norm(d1[rows].astype(np.float32) - d2[cols].astype(np.float32), axis=1)
+    order = np.lexsort((dist, rows))                  # by keypoint, then by distance
+    rows, cols, dist = rows[order], cols[order], dist[order]
+    first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    has_second = np.r_[first[1:], len(rows)] - first > 1
+    second = np.where(has_second, dist[np.minimum(first + 1, len(dist) - 1)], np.inf)
+    keep = first[(dist[first] < ratio * second) & (dist[first] <= limit[rows[first]])]
+    return k1[rows[keep]], k2[cols[keep]]
 
 
 class KeypointHomographyMatcher:
@@ -112,20 +177,51 @@ class KeypointHomographyMatcher:
             return None
         pairs = cv2.BFMatcher(self._norm).knnMatch(d1, d2, k=2)
         good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < c.ratio * p[1].distance]
-        if len(good) < c.min_matches:
+        src = k1[[g.queryIdx for g in good]].reshape(-1, 2)
+        dst = k2[[g.trainIdx for g in good]].reshape(-1, 2)
+        hm, wm = marker.shape[:2]
+        H, n = self._fit(src, dst, hm, wm)
+        if H is None:
             return None
-        src = k1[[g.queryIdx for g in good]]
-        dst = k2[[g.trainIdx for g in good]]
-        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, c.ransac_thresh,
-                                     maxIters=10000, confidence=0.999)
-        if H is None or mask is None or int(mask.sum()) < c.min_inliers:
-            return None
-        if not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
-            return None
-        H = H / H[2, 2]
-        if np.linalg.det(H[:2, :2]) <= 0:  # a mirrored marker is a wrong fit
-            return None
+        if c.guide_radius > 0:
+            second = np.full(len(k1), -1.0)
+            for p in pairs:
+                if len(p) == 2:
+                    second[p[1].queryIdx] = p[1].distance
+            g_src, g_dst = guided_matches(k1, d1, k2, d2, H, c.guide_radius, c.ratio, second)
+            if len(g_src) > n:
+                H2, n2 = self._fit(g_src, g_dst, hm, wm)
+                if H2 is not None and n2 > n:
+                    H, src, dst = H2, g_src, g_dst
+        # MAGSAC++ returns its weighted model, which on a few dozen inliers can sit a pixel or
+        # more from their least-squares fit at the marker's far side
+        sel = np.linalg.norm(apply_homography(H, src) - dst, axis=1) < 0.5 * c.ransac_thresh
+        if sel.sum() >= c.min_inliers:
+            H3, _ = cv2.findHomography(src[sel], dst[sel], 0)
+            if H3 is not None and np.isfinite(H3).all() and abs(H3[2, 2]) > 1e-12 \
+                    and is_plausible_homography(H3 / H3[2, 2], hm, wm):
+                H = H3 / H3[2, 2]
         return H
+
+    def _fit(self, src: np.ndarray, dst: np.ndarray, hm: int, wm: int) -> tuple[np.ndarray | None, int]:
+        """MAGSAC homography ``(3, 3)`` from matched points ``(n, 2)`` and its inlier count;
+        ``(None, 0)`` when none can show the ``hm x wm`` marker (see ``refits``)."""
+        c = self.config
+        for _ in range(c.refits):
+            if len(src) < max(c.min_matches, c.min_inliers):
+                break
+            H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, c.ransac_thresh,
+                                         maxIters=10000, confidence=0.999)
+            if H is None or mask is None or int(mask.sum()) < c.min_inliers:
+                break
+            if not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
+                break
+            H = H / H[2, 2]
+            inl = mask.ravel().astype(bool)
+            if is_plausible_homography(H, hm, wm):
+                return H, int(inl.sum())
+            src, dst = src[~inl], dst[~inl]
+        return None, 0
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         """Correspondence of every marker pixel; all NaN with confidence 0 on failure.

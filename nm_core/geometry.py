@@ -49,6 +49,33 @@ def homography_map(H: np.ndarray, h: int, w: int) -> np.ndarray:
     return out
 
 
+def outline_quad(H: np.ndarray, h: int, w: int) -> np.ndarray:
+    """The ``h x w`` marker's outline (pixel edges, clockwise from top-left) through ``H``:
+    ``(4, 2)``, NaN rows for corners at infinity."""
+    c = np.float64([[0, 0], [w, 0], [w, h], [0, h]]) - 0.5
+    return apply_homography(H, c)
+
+
+def is_plausible_homography(H: np.ndarray, h: int, w: int, min_area: float = 64.0,
+                            max_stretch: float = 100.0) -> bool:
+    """Whether ``H`` ``(3, 3)`` can show an ``h x w`` marker: its outline maps to a convex,
+    unmirrored quad of at least ``min_area`` px^2, nowhere near the horizon (the local area
+    scale at the corners varies by at most ``max_stretch``). A fit to matches along a line
+    or on a repeated pattern is often none of these."""
+    q = outline_quad(H, h, w)
+    if not np.isfinite(q).all():
+        return False
+    e = np.roll(q, -1, 0) - q
+    cross = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
+    # corner i's cross product is twice triangle (i-1, i, i+1); the four add up to 4 x area
+    if not (cross > 0).all() or cross.sum() / 4 < min_area:
+        return False
+    # a homography's area scale at x is det(H) / d(x)^3, d its projective denominator (one
+    # sign over a convex quad that does not cross the horizon)
+    d = np.abs((np.float64([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]]) - [0.5, 0.5, 0]) @ H[2])
+    return bool(d.max() ** 3 <= max_stretch * d.min() ** 3)
+
+
 def scale_matrix(sx: float, sy: float) -> np.ndarray:
     """Homography that resizes an image by ``(sx, sy)`` under the pixel-centre convention.
 

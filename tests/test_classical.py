@@ -64,3 +64,55 @@ def test_a_hint_narrows_the_search_and_a_wrong_hint_fails_instead_of_guessing():
     assert not m.match(poster, img, init=far).found
     assert m.match(poster, img).found
     assert search_window(np.full((4, 4, 2), np.nan), 480, 640, 0.15) is None
+
+
+def test_only_homographies_that_can_show_the_marker_are_plausible():
+    from nm_core.geometry import is_plausible_homography
+
+    assert is_plausible_homography(np.eye(3), 100, 200)
+    assert is_plausible_homography(np.array([[0.5, 0.1, 40], [0.0, 0.6, 30], [4e-4, 0, 1]]), 100, 200)
+    assert not is_plausible_homography(np.diag([-1.0, 1.0, 1.0]), 100, 200)         # mirrored
+    assert not is_plausible_homography(np.array([[1.0, 2.0, 0], [0.5, 1.0, 0], [0, 0, 1]]), 100, 200)  # a line
+    assert not is_plausible_homography(np.diag([0.05, 0.05, 1.0]), 100, 200)        # a few pixels
+    assert not is_plausible_homography(np.array([[1.0, 0, 0], [0, 1, 0], [-0.0099, 0, 1]]), 100, 200)  # near the horizon
+
+
+def test_a_fit_that_cannot_show_the_marker_is_set_aside_for_the_true_one():
+    """Matches on a repeated pattern or a cluster can agree on a homography that cannot show
+    the marker (here: one that puts its left side near the horizon) with more inliers than
+    the true one; it is rejected and the fit repeated on the rest."""
+    from nm_core.classical import KeypointHomographyMatcher, SIFT_H
+    from nm_core.geometry import apply_homography
+
+    rng = np.random.default_rng(0)
+    H = np.array([[0.8, 0.1, 50], [-0.1, 0.9, 40], [2e-4, 1e-4, 1]])
+    src_true = rng.uniform(0, [200, 100], (30, 2))
+    src_wrong = rng.uniform(0, [200, 100], (60, 2))
+    wrong = np.array([[1.0, 0, 0], [0, 1, 0], [-0.0099, 0, 1]])
+    src = np.concatenate([src_true, src_wrong])
+    dst = np.concatenate([apply_homography(H, src_true), apply_homography(wrong, src_wrong)])
+    dst += rng.normal(0, 0.3, dst.shape)
+    got, n = KeypointHomographyMatcher(SIFT_H, "sift-h")._fit(src, dst, 100, 200)
+    assert got is not None and 25 <= n <= 32
+    corners = np.float64([[0, 0], [199, 0], [199, 99], [0, 99]])
+    assert np.abs(apply_homography(got, corners) - apply_homography(H, corners)).max() < 1.0
+
+
+def test_guided_matching_recovers_matches_the_ratio_test_drops_on_a_repeat():
+    """A detail that repeats elsewhere in the image fails Lowe's ratio test (two equally
+    good candidates); near where the homography puts it only the true one competes. A lone
+    candidate there whose descriptor is not one of the two best anywhere is not taken."""
+    from nm_core.classical import guided_matches
+
+    rng = np.random.default_rng(1)
+    k1 = rng.uniform(0, 100, (50, 2))
+    d1 = rng.normal(size=(50, 32)).astype(np.float32)
+    H = np.array([[1.0, 0, 20], [0, 1.0, 10], [0, 0, 1]])
+    k2 = np.concatenate([k1 + [20, 10], k1 + [300, 0]])                 # every detail twice
+    d2 = np.concatenate([d1, d1 + 0.01]).astype(np.float32)
+    second = np.linalg.norm(d1 - (d1 + 0.01), axis=1)                   # the repeat's distance
+    src, dst = guided_matches(k1, d1, k2, d2, H, 5.0, 0.8, second)
+    assert len(src) == 50 and np.abs(dst - src - [20, 10]).max() < 1e-9
+    far = rng.normal(size=(50, 32)).astype(np.float32)                   # unrelated descriptors there
+    src, _ = guided_matches(k1, d1, k1 + [20, 10], far, H, 5.0, 0.8, second)
+    assert len(src) == 0

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..geometry import apply_homography
+from ..geometry import apply_homography, is_plausible_homography
 
 
 def _tps_kernel(r2: np.ndarray) -> np.ndarray:
@@ -160,17 +160,6 @@ def _homography(rng, cfg: WarpConfig, msize, isize) -> np.ndarray:
     return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
 
 
-def _convex_positive(H: np.ndarray, msize) -> bool:
-    """Whether the marker's outline maps to a non-degenerate, non-mirrored convex quad."""
-    hm, wm = msize
-    c = apply_homography(H, np.float64([[0, 0], [wm, 0], [wm, hm], [0, hm]]) - 0.5)
-    if not np.isfinite(c).all():
-        return False
-    e = np.roll(c, -1, 0) - c
-    cross = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
-    return bool((cross > 0).all())
-
-
 def _bend(rng, cfg: WarpConfig) -> TPS:
     g = np.linspace(-1, 1, cfg.tps_grid)
     src = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
@@ -193,7 +182,7 @@ def random_warp(rng: np.random.Generator, cfg: WarpConfig, marker_size: tuple[in
     kind = cfg.kinds[int(rng.integers(0, len(cfg.kinds)))]
     for _ in range(100):
         H = (_affine if kind == "affine" else _homography)(rng, cfg, marker_size, image_size)
-        if not _convex_positive(H, marker_size):
+        if not is_plausible_homography(H, *marker_size, min_area=0.0, max_stretch=np.inf):
             continue
         bend = None
         if kind == "tps":
