@@ -31,10 +31,11 @@ class SmoothPool:
         self.pool, self.photos = pool, pool.photos
 
     def marker(self, rng, h, w):
-        return cv2.GaussianBlur(self.pool.marker(rng, h, w), (0, 0), 6)
+        marker, source = self.pool.marker(rng, h, w)
+        return cv2.GaussianBlur(marker, (0, 0), 6), source
 
-    def background(self, rng, h, w):
-        return self.pool.background(rng, h, w)
+    def background(self, rng, h, w, exclude=-1):
+        return self.pool.background(rng, h, w, exclude)
 
 
 @pytest.mark.parametrize("index", range(6))
@@ -91,3 +92,22 @@ def test_user_folder_pool(tmp_path):
         cv2.imwrite(str(tmp_path / f"{i}.png"), (rng.random((50, 70, 3)) * 255).astype(np.uint8))
     p = make_pair(ImagePool(tmp_path), config_for("default", (64, 96)), 0, 0)
     assert p.image.shape == (64, 96, 3)
+
+
+def test_the_background_is_never_cut_from_the_markers_photo(tmp_path):
+    """A background cut from the marker's own photo shows the marker twice (once unwarped),
+    and a matcher that finds that copy is marked wrong: every pair's background comes from
+    another photo than its marker."""
+    rng = np.random.default_rng(0)
+    for i, colour in enumerate([(0, 0, 255), (0, 255, 0), (255, 0, 0)]):
+        noise = rng.integers(0, 40, (60, 80, 3))
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.clip(np.array(colour) * 0.8 + noise, 0, 255).astype(np.uint8))
+    cfg = config_for("none", (64, 96), marker_size=(32, 48))
+    for index in range(30):
+        p = make_pair(ImagePool(tmp_path), cfg, 0, index)
+        covered = np.zeros(p.image.shape[:2], np.uint8)
+        hull = cv2.convexHull(p.map.reshape(-1, 2).astype(np.float32)).astype(np.int32)
+        cv2.fillConvexPoly(covered, hull, 1)
+        behind = cv2.dilate(covered, np.ones((5, 5), np.uint8)) == 0
+        assert behind.sum() > 50, index
+        assert p.image[behind].mean(0).argmax() != p.marker.reshape(-1, 3).mean(0).argmax(), index

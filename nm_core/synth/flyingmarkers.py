@@ -92,8 +92,8 @@ def make_pair(pool: ImagePool, cfg: SynthConfig, seed: int, index: int) -> Pair:
     """Draw pair ``index`` of the set ``seed``."""
     rng = np.random.default_rng([seed, index])
     (H, W), (hm, wm) = cfg.image_size, cfg.marker_size
-    marker = pool.marker(rng, hm, wm)
-    background = pool.background(rng, H, W)
+    marker, source = pool.marker(rng, hm, wm)
+    background = pool.background(rng, H, W, exclude=source)
     warp = random_warp(rng, cfg.warp, (hm, wm), (H, W))
     image_ref, alpha = render(marker, background, warp)
     gt = warp.forward(pixel_grid(hm, wm)).astype(np.float32)

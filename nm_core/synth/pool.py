@@ -64,25 +64,34 @@ class ImagePool:
                 raise ImageError(f"{folder}: no images found")
             self.photos = []
 
-    def _photo(self, rng: np.random.Generator) -> np.ndarray:
-        if self.files:
-            return load_image(self.files[int(rng.integers(0, len(self.files)))])
-        return self.photos[int(rng.integers(0, len(self.photos)))]
+    def _photo(self, rng: np.random.Generator, exclude: int = -1) -> tuple[np.ndarray, int]:
+        """A random photo and its index, never the one at ``exclude`` (where there are others)."""
+        n = len(self.files) or len(self.photos)
+        if 0 <= exclude < n and n > 1:
+            i = int(rng.integers(0, n - 1))
+            i += i >= exclude
+        else:
+            i = int(rng.integers(0, n))
+        return (load_image(self.files[i]) if self.files else self.photos[i]), i
 
-    def marker(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-        """A marker ``(h, w, 3)``: half posters, half photos for the built-in pool."""
+    def marker(self, rng: np.random.Generator, h: int, w: int) -> tuple[np.ndarray, int]:
+        """A marker ``(h, w, 3)`` and the index of the photo it was cut from (-1: a poster,
+        half of the built-in pool's markers)."""
         if not self.files and rng.random() < 0.5:
             # Posters are seeded from the pair's stream; the split offsets keep halves apart.
             seed = int(rng.integers(0, 2**31)) * 2 + (self.split == "test")
-            return make_poster(np.random.default_rng(seed), h, w, self.photos)
-        return random_crop(rng, self._photo(rng), h, w)
+            return make_poster(np.random.default_rng(seed), h, w, self.photos), -1
+        photo, i = self._photo(rng)
+        return random_crop(rng, photo, h, w), i
 
-    def background(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-        """A background ``(h, w, 3)``, mostly photos."""
+    def background(self, rng: np.random.Generator, h: int, w: int, exclude: int = -1) -> np.ndarray:
+        """A background ``(h, w, 3)``, mostly photos, never cut from the photo ``exclude``:
+        another view of the marker's own photo behind it would show the marker twice, and
+        the truth would then be one of two equally good answers."""
         if not self.files and rng.random() < 0.3:
             seed = int(rng.integers(0, 2**31)) * 2 + (self.split == "test")
             return make_poster(np.random.default_rng(seed), h, w, self.photos)
-        return random_crop(rng, self._photo(rng), h, w)
+        return random_crop(rng, self._photo(rng, exclude)[0], h, w)
 
 
 def random_crop(rng: np.random.Generator, img: np.ndarray, h: int, w: int) -> np.ndarray:

@@ -115,7 +115,7 @@ def make_posed_pair(pool: ImagePool, seed: int, index: int, size: tuple[int, int
     span = wall_depth * w / f * 1.6
     wall = Plane(np.array([0, 0, -1.0]), -wall_depth, np.array([-span / 2, -span * 0.375, wall_depth]),
                  np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (span, span * 0.75), wall_tex)
-    planes = [wall] + [_panel(rng, pool.marker(rng, 240, 320), rng.uniform(2, wall_depth - 0.5),
+    planes = [wall] + [_panel(rng, pool.marker(rng, 240, 320)[0], rng.uniform(2, wall_depth - 0.5),
                               np.deg2rad(50)) for _ in range(int(rng.integers(1, panels + 1)))]
     R = _rotation(rng, max_rotation)
     t = rng.normal(size=3) * np.array([1, 0.5, 0.5]) * rng.uniform(0.1, 0.25) * wall_depth
