@@ -18,7 +18,7 @@ import numpy as np
 
 from .correspondence import Correspondence
 from .filters import wide_blur
-from .geometry import apply_homography, fit_homography, inside, pixel_grid, resize_map, sample, sample_replicate
+from .geometry import apply_homography, fit_homography, homography_map, scale_matrix, inside, pixel_grid, resize_map, sample, sample_replicate
 from .matchers import accepts_init
 
 
@@ -30,6 +30,12 @@ class PolishConfig:
     accept: float = 0.8      # kept only if the alignment error falls below this share of before
     min_shift: float = 0.75  # ... and it moves the map by more than this (image px, mean): below,
                              # the flow's own noise is as large as what it corrects
+    reach: float = 40.0      # keypoints of the pulled-back image are matched this far (working
+                             # px; 0: off)
+    planar_matches: int = 30 # with this many keypoint matches, 80% of them within 1 px of one
+                             # homography tells a flat marker: flow is not run on it
+    snap: float = 2.0        # a polished map within this (working px, 90% of pixels) of its own
+                             # homography is replaced by it: flow noise on a flat marker
 
 
 def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
@@ -41,31 +47,142 @@ def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
     return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0) if normalise else d
 
 
-def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float, degree: int = 3) -> np.ndarray:
-    """Smooth ``values`` ``(h, w, c)`` under ``weight`` ``(h, w)``: a global low-degree
-    polynomial surface fitted by weighted least squares, plus the weighted local average
-    (normalised convolution over ``sigma`` pixels) of what it leaves; ``(h, w, c)``.
+def _bspline_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic B-spline at positions ``t`` ``(n,)`` in control-point units (``1 <= t <= k-2``):
+    the first of the four control points each depends on, and their weights ``(n, 4)``."""
+    i = np.floor(t).astype(int)
+    u = t - i
+    return i - 1, np.stack([(1 - u) ** 3 / 6, (3 * u ** 3 - 6 * u ** 2 + 4) / 6,
+                            (-3 * u ** 3 + 3 * u ** 2 + 3 * u + 1) / 6, u ** 3 / 6], 1)
 
-    Where the weight vanishes (an untextured corner, the border band) the answer is then the
-    surface, which carries a bend's shape into it, not the flat continuation a local
-    average alone gives."""
+
+def bspline_basis(x: np.ndarray, n: int, knots: int) -> np.ndarray:
+    """Uniform cubic B-spline basis ``(len(x), knots)`` at pixel positions ``x`` over a side
+    of ``n`` pixels, its ``knots`` control points spread so that pixels 0 .. n-1 span the
+    middle ``knots - 3`` intervals."""
+    t = np.clip(np.asarray(x, np.float64), 0, n - 1) / max(n - 1, 1) * (knots - 3) + 1.0
+    i0, wts = _bspline_weights(np.minimum(t, knots - 2 - 1e-9))
+    B = np.zeros((len(t), knots))
+    rows = np.arange(len(t))
+    for k in range(4):
+        B[rows, i0 + k] = wts[:, k]
+    return B
+
+
+@dataclass(frozen=True)
+class Spline:
+    """A smooth field on an ``h x w`` grid: control values ``(ky, kx, c)`` of a tensor cubic
+    B-spline."""
+
+    coef: np.ndarray
+    h: int
+    w: int
+
+    @staticmethod
+    def fit(points: np.ndarray, values: np.ndarray, weight: np.ndarray, h: int, w: int,
+            knots: int = 8, stiffness: float = 1e-3) -> "Spline":
+        """Weighted least squares to scattered ``values`` ``(n, c)`` at ``points`` ``(n, 2)``
+        (x, y pixels), the second differences of the control values penalised by
+        ``stiffness`` (relative to the data's weight): where there are no data, the field
+        continues linearly from its neighbours."""
+        kx, ky = min(knots, max(4, w // 8)), min(knots, max(4, h // 8))
+        Bx, By = bspline_basis(points[:, 0], w, kx), bspline_basis(points[:, 1], h, ky)
+        A = (By[:, :, None] * Bx[:, None, :]).reshape(len(points), ky * kx)
+        AtW = A.T * weight.astype(np.float64)
+        lhs = AtW @ A
+        D2 = lambda k: np.diff(np.eye(k), 2, axis=0)
+        P = np.kron(np.eye(ky), D2(kx).T @ D2(kx)) + np.kron(D2(ky).T @ D2(ky), np.eye(kx))
+        lam = stiffness * max(float(np.trace(lhs)) / (kx * ky), 1e-12)
+        coef = np.linalg.solve(lhs + lam * (P + 1e-9 * np.eye(kx * ky)), AtW @ values.astype(np.float64))
+        return Spline(coef.reshape(ky, kx, -1), h, w)
+
+    def grid(self) -> np.ndarray:
+        """The field at every pixel, ``(h, w, c)`` float32 (``Y C X^T`` per channel)."""
+        ky, kx, c = self.coef.shape
+        X = bspline_basis(np.arange(self.w), self.w, kx)
+        Y = bspline_basis(np.arange(self.h), self.h, ky)
+        return np.stack([Y @ self.coef[..., k] @ X.T for k in range(c)], -1).astype(np.float32)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """The field at ``points`` ``(n, 2)`` -> ``(n, c)``."""
+        ky, kx, c = self.coef.shape
+        Bx, By = bspline_basis(points[:, 0], self.w, kx), bspline_basis(points[:, 1], self.h, ky)
+        return np.einsum("ny,yxc,nx->nc", By, self.coef, Bx)
+
+
+def smooth_surface(values: np.ndarray, weight: np.ndarray, sigma: float) -> np.ndarray:
+    """Smooth ``values`` ``(h, w, c)`` under ``weight`` ``(h, w)``: a penalised spline
+    (``Spline.fit`` on every 4th pixel) plus the weighted local average (normalised
+    convolution over ``sigma`` pixels) of what it leaves; ``(h, w, c)``.
+
+    The spline follows a bend region by region (a paper's curl is not one polynomial), and
+    where the weight vanishes (an untextured corner, the border band) it continues the bend
+    from its neighbours, not flat as a local average alone would."""
     h, w, c = values.shape
-    # the monomials x^i y^j (i + j <= degree, coordinates in [-1, 1]) are outer products of
-    # powers of x and of y: fitted on every 4th pixel, evaluated everywhere as Y C X^T
-    powers = lambda n: np.linspace(-1, 1, n)[:, None] ** np.arange(degree + 1)[None, :]
-    X, Y = powers(w), powers(h)
-    terms = [(i, j) for i in range(degree + 1) for j in range(degree + 1 - i)]
-    A = np.stack([np.outer(Y[::4, j], X[::4, i]).reshape(-1) for i, j in terms], 1)
-    wt = np.sqrt(weight[::4, ::4].reshape(-1, 1).astype(np.float64))
-    coef = np.linalg.lstsq(A * wt, values[::4, ::4].reshape(-1, c) * wt, rcond=None)[0]
-    C = np.zeros((c, degree + 1, degree + 1))
-    for k, (i, j) in enumerate(terms):
-        C[:, j, i] = coef[k]
-    surface = np.stack([Y @ C[k] @ X.T for k in range(c)], -1).astype(np.float32)
+    pts = pixel_grid(h, w, stride=4).reshape(-1, 2)
+    surface = Spline.fit(pts, values[::4, ::4].reshape(-1, c), weight[::4, ::4].reshape(-1), h, w).grid()
     wt = weight.astype(np.float32)
     rest = wide_blur((values - surface) * wt[..., None], sigma).reshape(h, w, c) \
         / (wide_blur(wt, sigma)[..., None] + 1e-6)
     return surface + rest
+
+
+@dataclass(frozen=True)
+class KeypointOffsets:
+    """Where the marker's keypoints lie in the image pulled back onto it along a rough map.
+
+    field: the offsets as a smooth field ``(h, w, 2)`` (marker pixel -> pulled-back pixel);
+    matches: robust matches; planar: the share of them within 1 px of the single homography
+    ``G`` ``(3, 3)`` (marker -> pulled-back pixels) that fits them best."""
+
+    field: np.ndarray
+    matches: int
+    planar: float
+    G: np.ndarray
+
+
+def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, reach: float,
+                     min_matches: int = 12) -> KeypointOffsets | None:
+    """SIFT keypoints of ``marker`` ``(h, w, 3)`` matched to those of ``pulled`` ``(h, w, 3)``
+    (the image pulled back onto the marker along a rough map) within ``reach`` px, over
+    ``valid`` ``(h, w)``; a penalised spline fitted to their offsets with robust reweighting.
+    None with fewer than ``min_matches``.
+
+    A homography fitted to a bent marker can be tens of pixels off at its far side, beyond
+    what flow reaches; keypoints find those offsets wherever the marker has detail. And where
+    they all agree with one homography the marker is flat, which the alignment error alone
+    cannot tell: flow lowers it on a flat marker seen at a slant too, by fitting the slant's
+    blur."""
+    from .classical import guided_matches
+
+    h, w = marker.shape[:2]
+    sift = cv2.SIFT_create(2000)
+    k1, d1 = sift.detectAndCompute(cv2.cvtColor(marker, cv2.COLOR_RGB2GRAY), None)
+    k2, d2 = sift.detectAndCompute(cv2.cvtColor(pulled, cv2.COLOR_RGB2GRAY), valid.astype(np.uint8))
+    if d1 is None or d2 is None or len(k1) < min_matches or len(k2) < min_matches:
+        return None
+    p1, p2 = np.float64([k.pt for k in k1]), np.float64([k.pt for k in k2])
+    second = np.full(len(p1), -1.0)
+    for pair in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2):
+        if len(pair) == 2:
+            second[pair[1].queryIdx] = pair[1].distance
+    src, dst = guided_matches(p1, d1, p2, d2, np.eye(3), reach, 0.8, second)
+    if len(src) < min_matches:
+        return None
+    off = dst - src
+    wt = np.ones(len(src))
+    for _ in range(4):      # Cauchy reweighting: a wrong match counts less the farther it is off
+        spline = Spline.fit(src, off, wt, h, w, knots=6, stiffness=1e-2)
+        wt = 1.0 / (1.0 + (np.linalg.norm(spline(src) - off, axis=1) / 2.0) ** 2)
+    inl = wt > 0.5
+    if inl.sum() < min_matches:
+        return None
+    G, _ = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 1.0, maxIters=5000, confidence=0.999)
+    if G is None or not np.isfinite(G).all() or abs(G[2, 2]) < 1e-12:
+        return None
+    G = G / G[2, 2]
+    planar = float((np.linalg.norm(apply_homography(G, src[inl]) - dst[inl], axis=1) < 1.0).mean())
+    return KeypointOffsets(spline.grid(), int(inl.sum()), planar, G)
 
 
 def _to8(d: np.ndarray) -> np.ndarray:
@@ -125,6 +242,18 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
         return cur + smooth_surface(sample_replicate(cur, q) - cur, wgt, sigma)
 
     starts = [(m, ms)]
+    kp = keypoint_offsets(mk, sample(image, ms), ok, config.reach) if config.reach > 0 else None
+    if kp is not None and kp.matches >= config.planar_matches and kp.planar >= 0.8:
+        # flat: the homography G corrects the map, where it needs correcting at all
+        corners = np.float64([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+        if np.abs(apply_homography(kp.G, corners) - corners).max() < 1.0:
+            return m
+        moved = sample_replicate(ms, apply_homography(kp.G, grid))
+        return _snapped(m, moved, ok, hm, wm) if is_homography_map(m) \
+            else (m + resize_map(moved - ms, hm, wm)).astype(np.float32)
+    if kp is not None:
+        bent = sample_replicate(ms, grid + kp.field)
+        starts.append((m + resize_map(bent - ms, hm, wm), bent))
     if start is not None:
         ss = resize_map(np.nan_to_num(start, nan=-1e4), h, w)
         if inside(ss, *image.shape[:2])[ok].all():
@@ -142,9 +271,25 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
         return m
     if float(np.linalg.norm(cur - ms, axis=-1)[ok].mean()) <= config.min_shift:
         return m
+    if is_homography_map(m):
+        Hw = fit_homography(cur, ok.astype(np.float32), robust=False, stride=2)
+        if Hw is not None and np.percentile(
+                np.linalg.norm(cur - homography_map(Hw, h, w), axis=-1)[ok], 90) < config.snap:
+            return _snapped(m, cur, ok, hm, wm)
     # compose the smooth residual at full resolution: upsampling the residual (not the map)
     # keeps the border exact
     return (base + resize_map(cur - base_s, hm, wm)).astype(np.float32)
+
+
+def _snapped(m: np.ndarray, cur: np.ndarray, ok: np.ndarray, hm: int, wm: int) -> np.ndarray:
+    """The homography map ``(hm, wm, 2)`` closest to the working-grid map ``cur`` over ``ok``;
+    ``m`` where it cannot be fitted."""
+    h, w = cur.shape[:2]
+    Hw = fit_homography(cur, ok.astype(np.float32), robust=False, stride=2)
+    if Hw is None:
+        return m
+    Hf = Hw @ scale_matrix(w / wm, h / hm)
+    return homography_map(Hf / Hf[2, 2], hm, wm)
 
 
 def is_homography_map(m: np.ndarray, H: np.ndarray | None = None, tol: float = 0.01) -> bool:

@@ -65,14 +65,37 @@ def test_track_corners_of_a_bent_marker_come_from_its_map():
 
 def test_a_bend_beyond_the_flow_s_reach_is_followed_from_the_last_frame():
     """In a video the polish also starts from the last frame's map: a start far off at the
-    corners (the base's homography on a strong bend) is not what it ends with."""
+    corners (the base's homography on a strong bend) is not what it ends with, even where
+    the marker has no keypoints to say where the bend went (here: keypoints off)."""
     marker, image, truth = _scene(bend=70.0)
     far = homography_map(H, HM, WM)                           # the bend ignored: 70 px off
     last = truth + np.float32([1.5, -1.0])                    # last frame: the poster moved
     valid = np.ones((HM, WM), bool)
-    alone = polish_map(marker, image, far, valid)
-    both = polish_map(marker, image, far, valid, start=last)
+    flow_only = PolishConfig(reach=0.0)
+    alone = polish_map(marker, image, far, valid, flow_only)
+    both = polish_map(marker, image, far, valid, flow_only, start=last)
     assert _err(both, truth) < 0.1 and _err(alone, truth) > 1.0, (_err(both, truth), _err(alone, truth))
+
+
+def test_keypoints_carry_the_polish_to_a_bend_beyond_the_flow_s_reach():
+    """On a single photo there is no last frame: the keypoints of the image pulled back along
+    the homography say where the bend went, 70 px off at its middle."""
+    marker, image, truth = _scene(bend=70.0)
+    far = homography_map(H, HM, WM)
+    valid = np.ones((HM, WM), bool)
+    assert _err(polish_map(marker, image, far, valid), truth) < 0.5
+    assert _err(polish_map(marker, image, far, valid, PolishConfig(reach=0.0)), truth) > 1.0
+
+
+def test_a_flat_marker_off_by_a_few_pixels_stays_a_homography():
+    """Keypoints that all agree with one homography tell a flat marker: the map is corrected
+    by that homography, and no flow bends it."""
+    from nm_core.polish import is_homography_map
+
+    marker, image, truth = _scene(bend=0.0)
+    off = homography_map(np.array([[1.0, 0, 3.0], [0, 1.0, -2.0], [0, 0, 1]]) @ H, HM, WM)
+    out = polish_map(marker, image, off, np.ones((HM, WM), bool))
+    assert is_homography_map(out, tol=0.05) and _err(out, truth) < 0.3, _err(out, truth)
 
 
 def test_the_smoothing_carries_a_bend_into_an_untextured_corner():
