@@ -93,11 +93,12 @@ def _near_pairs(q: np.ndarray, k: np.ndarray, radius: float) -> tuple[np.ndarray
     return rows[close], cols[close]
 
 
-def guided_matches(k1: np.ndarray, d1: np.ndarray, k2: np.ndarray, d2: np.ndarray, H: np.ndarray,
+def guided_matches(k1: np.ndarray, d1: np.ndarray, k2: np.ndarray, d2: np.ndarray, predicted: np.ndarray,
                    radius: float, ratio: float, limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Matches between keypoints ``k1`` ``(N, 2)`` and ``k2`` ``(M, 2)`` guided by the homography
-    ``H`` ``(3, 3)``: each ``k1`` point takes the descriptor-nearest of the ``k2`` points within
-    ``radius`` px of where ``H`` puts it, when that is nearer than ``ratio`` times the second
+    """Matches between keypoints ``k1`` ``(N, 2)`` and ``k2`` ``(M, 2)`` guided by where a first
+    fit puts the ``k1`` points, ``predicted`` ``(N, 2)``: each ``k1`` point takes the
+    descriptor-nearest of the ``k2`` points within ``radius`` px of its prediction, when that
+    is nearer than ``ratio`` times the second
     there and no farther than ``limit`` ``(N,)`` (its second-nearest descriptor anywhere: a
     lone candidate must still be one of the two best). Descriptors ``d1`` ``(N, D)``, ``d2``
     ``(M, D)``: float (L2) or packed bits uint8 (Hamming). Returns the matched points
@@ -106,7 +107,7 @@ def guided_matches(k1: np.ndarray, d1: np.ndarray, k2: np.ndarray, d2: np.ndarra
     The global ratio test drops a match whenever the marker repeats a detail anywhere; near
     its predicted place the repeat is usually absent, so the inliers come to cover the whole
     marker, not only its most distinctive part, and the far side of the fit stops drifting."""
-    rows, cols = _near_pairs(apply_homography(H, k1), k2, radius)
+    rows, cols = _near_pairs(predicted, k2, radius)
     if len(rows) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     if d1.dtype == np.uint8:
@@ -188,7 +189,8 @@ class KeypointHomographyMatcher:
             for p in pairs:
                 if len(p) == 2:
                     second[p[1].queryIdx] = p[1].distance
-            g_src, g_dst = guided_matches(k1, d1, k2, d2, H, c.guide_radius, c.ratio, second)
+            g_src, g_dst = guided_matches(k1, d1, k2, d2, apply_homography(H, k1), c.guide_radius,
+                                          c.ratio, second)
             if len(g_src) > n:
                 H2, n2 = self._fit(g_src, g_dst, hm, wm)
                 if H2 is not None and n2 > n:

@@ -11,6 +11,7 @@ exact homography on a flat poster is not traded for flow noise.
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import cv2
@@ -141,6 +142,22 @@ class KeypointOffsets:
     G: np.ndarray
 
 
+_MARKER_KEYPOINTS: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
+
+
+def _marker_keypoints(marker: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """SIFT keypoints ``(n, 2)`` and descriptors of the (working-size) marker, remembered for
+    the last few markers: a video polishes the same marker every frame."""
+    key = hashlib.blake2b(np.ascontiguousarray(marker).data, digest_size=16).digest() \
+        + bytes(str(marker.shape), "ascii")
+    if key not in _MARKER_KEYPOINTS:
+        if len(_MARKER_KEYPOINTS) >= 8:
+            _MARKER_KEYPOINTS.pop(next(iter(_MARKER_KEYPOINTS)))
+        k, d = cv2.SIFT_create(2000).detectAndCompute(cv2.cvtColor(marker, cv2.COLOR_RGB2GRAY), None)
+        _MARKER_KEYPOINTS[key] = (np.float64([p.pt for p in k]).reshape(-1, 2), d)
+    return _MARKER_KEYPOINTS[key]
+
+
 def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, reach: float,
                      min_matches: int = 12) -> KeypointOffsets | None:
     """SIFT keypoints of ``marker`` ``(h, w, 3)`` matched to those of ``pulled`` ``(h, w, 3)``
@@ -156,24 +173,34 @@ def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, 
     from .classical import guided_matches
 
     h, w = marker.shape[:2]
-    sift = cv2.SIFT_create(2000)
-    k1, d1 = sift.detectAndCompute(cv2.cvtColor(marker, cv2.COLOR_RGB2GRAY), None)
-    k2, d2 = sift.detectAndCompute(cv2.cvtColor(pulled, cv2.COLOR_RGB2GRAY), valid.astype(np.uint8))
-    if d1 is None or d2 is None or len(k1) < min_matches or len(k2) < min_matches:
+    p1, d1 = _marker_keypoints(marker)
+    k2, d2 = cv2.SIFT_create(2000).detectAndCompute(cv2.cvtColor(pulled, cv2.COLOR_RGB2GRAY),
+                                                    valid.astype(np.uint8))
+    if d1 is None or d2 is None or len(p1) < min_matches or len(k2) < min_matches:
         return None
-    p1, p2 = np.float64([k.pt for k in k1]), np.float64([k.pt for k in k2])
+    p2 = np.float64([k.pt for k in k2])
+    # the pulled-back image looks like the marker: nearest descriptors with the ratio test,
+    # kept where they land within reach, give a first field; then each keypoint competes only
+    # near where that puts it, which recovers the matches a repeated detail took out
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    pairs = [p for p in knn if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
     second = np.full(len(p1), -1.0)
-    for pair in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2):
-        if len(pair) == 2:
-            second[pair[1].queryIdx] = pair[1].distance
-    src, dst = guided_matches(p1, d1, p2, d2, np.eye(3), reach, 0.8, second)
-    if len(src) < min_matches:
-        return None
-    off = dst - src
-    wt = np.ones(len(src))
-    for _ in range(4):      # Cauchy reweighting: a wrong match counts less the farther it is off
-        spline = Spline.fit(src, off, wt, h, w, knots=6, stiffness=1e-2)
-        wt = 1.0 / (1.0 + (np.linalg.norm(spline(src) - off, axis=1) / 2.0) ** 2)
+    for p in knn:
+        if len(p) == 2:
+            second[p[1].queryIdx] = p[1].distance
+    src = p1[[p[0].queryIdx for p in pairs]].reshape(-1, 2)
+    dst = p2[[p[0].trainIdx for p in pairs]].reshape(-1, 2)
+    near = np.linalg.norm(dst - src, axis=1) < reach
+    src, dst = src[near], dst[near]
+    for guided in (False, True):
+        if len(src) < min_matches:
+            return None
+        wt = np.ones(len(src))
+        for _ in range(4):  # Cauchy reweighting: a wrong match counts less the farther it is off
+            spline = Spline.fit(src, dst - src, wt, h, w, knots=6, stiffness=1e-2)
+            wt = 1.0 / (1.0 + (np.linalg.norm(src + spline(src) - dst, axis=1) / 2.0) ** 2)
+        if not guided:
+            src, dst = guided_matches(p1, d1, p2, d2, p1 + spline(p1), 5.0, 0.8, second)
     inl = wt > 0.5
     if inl.sum() < min_matches:
         return None

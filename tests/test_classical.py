@@ -107,12 +107,11 @@ def test_guided_matching_recovers_matches_the_ratio_test_drops_on_a_repeat():
     rng = np.random.default_rng(1)
     k1 = rng.uniform(0, 100, (50, 2))
     d1 = rng.normal(size=(50, 32)).astype(np.float32)
-    H = np.array([[1.0, 0, 20], [0, 1.0, 10], [0, 0, 1]])
     k2 = np.concatenate([k1 + [20, 10], k1 + [300, 0]])                 # every detail twice
     d2 = np.concatenate([d1, d1 + 0.01]).astype(np.float32)
     second = np.linalg.norm(d1 - (d1 + 0.01), axis=1)                   # the repeat's distance
-    src, dst = guided_matches(k1, d1, k2, d2, H, 5.0, 0.8, second)
+    src, dst = guided_matches(k1, d1, k2, d2, k1 + [20, 10], 5.0, 0.8, second)
     assert len(src) == 50 and np.abs(dst - src - [20, 10]).max() < 1e-9
     far = rng.normal(size=(50, 32)).astype(np.float32)                   # unrelated descriptors there
-    src, _ = guided_matches(k1, d1, k1 + [20, 10], far, H, 5.0, 0.8, second)
+    src, _ = guided_matches(k1, d1, k1 + [20, 10], far, k1 + [20, 10], 5.0, 0.8, second)
     assert len(src) == 0
