@@ -35,8 +35,6 @@ class PolishConfig:
                              # px; 0: off)
     planar_matches: int = 30 # with this many keypoint matches, 80% of them within 1 px of one
                              # homography tells a flat marker: flow is not run on it
-    snap: float = 2.0        # a polished map within this (working px, 90% of pixels) of its own
-                             # homography is replaced by it: flow noise on a flat marker
 
 
 def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
@@ -278,31 +276,34 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
         moved = sample_replicate(ms, apply_homography(kp.G, grid))
         return _snapped(m, moved, ok, hm, wm) if is_homography_map(m) \
             else (m + resize_map(moved - ms, hm, wm)).astype(np.float32)
-    if kp is not None:
+    if kp is not None and start is None:
+        # (in a video the last frame's polished map is the better start: the keypoints' field
+        # is only as good as their spread, and the last frame's is the bend itself, moved a
+        # little)
         bent = sample_replicate(ms, grid + kp.field)
         starts.append((m + resize_map(bent - ms, hm, wm), bent))
     if start is not None:
         ss = resize_map(np.nan_to_num(start, nan=-1e4), h, w)
         if inside(ss, *image.shape[:2])[ok].all():
             starts.append((start, ss))
-    # one pass from each start; the rest from the one that aligns best after it. One pass
-    # also tells whether there is anything to gain (a flat poster's exact fit: no).
+    # one pass from each start tells whether there is anything to gain (a flat poster's exact
+    # fit: no); the starts that gain go on to the last pass, and the best aligned is kept (the
+    # keypoints' start can lead after one pass and still end behind the homography's)
     tried = [(alignment_error(ref, image, c, ok), full, s0, c)
              for full, s0 in starts for c in [one_pass(s0)]]
-    err, base, base_s, cur = min(tried, key=lambda t: t[0])
-    if not err < config.accept * before:
+    tried = [t for t in tried if t[0] < config.accept * before]
+    if not tried:
         return m
-    for _ in range(config.passes - 1):
-        cur = one_pass(cur)
-    if not alignment_error(ref, image, cur, ok) < config.accept * before:
+    done = []
+    for _, full, s0, cur in tried:
+        for _ in range(config.passes - 1):
+            cur = one_pass(cur)
+        done.append((alignment_error(ref, image, cur, ok), full, s0, cur))
+    err, base, base_s, cur = min(done, key=lambda t: t[0])
+    if not err < config.accept * before:
         return m
     if float(np.linalg.norm(cur - ms, axis=-1)[ok].mean()) <= config.min_shift:
         return m
-    if is_homography_map(m):
-        Hw = fit_homography(cur, ok.astype(np.float32), robust=False, stride=2)
-        if Hw is not None and np.percentile(
-                np.linalg.norm(cur - homography_map(Hw, h, w), axis=-1)[ok], 90) < config.snap:
-            return _snapped(m, cur, ok, hm, wm)
     # compose the smooth residual at full resolution: upsampling the residual (not the map)
     # keeps the border exact
     return (base + resize_map(cur - base_s, hm, wm)).astype(np.float32)
