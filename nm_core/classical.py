@@ -1,14 +1,14 @@
 """Classical baselines: keypoints, ratio test and a robust homography (the paper's SIFT+H)."""
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .correspondence import Correspondence
-from .geometry import homography_map, inside, is_plausible_homography, apply_homography
+from .geometry import apply_homography, homography_map, inside, is_plausible_homography, normalised_homography
+from .images import content_key
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,16 @@ def _near_pairs(q: np.ndarray, k: np.ndarray, radius: float) -> tuple[np.ndarray
     return rows[close], cols[close]
 
 
+def second_distances(knn: list, n: int) -> np.ndarray:
+    """Each query's distance to its second-nearest descriptor, from ``knnMatch(..., k=2)``'s
+    answer for ``n`` queries; ``(n,)``, -1 where it has none."""
+    second = np.full(n, -1.0)
+    for p in knn:
+        if len(p) == 2:
+            second[p[1].queryIdx] = p[1].distance
+    return second
+
+
 def guided_matches(k1: np.ndarray, d1: np.ndarray, k2: np.ndarray, d2: np.ndarray, predicted: np.ndarray,
                    radius: float, ratio: float, limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Matches between keypoints ``k1`` ``(N, 2)`` and ``k2`` ``(M, 2)`` guided by where a first
@@ -156,7 +166,7 @@ class KeypointHomographyMatcher:
 
     def _marker_features(self, marker: np.ndarray):
         """Keypoints of the marker, cached: a video matches the same marker in every frame."""
-        key = hashlib.blake2b(np.ascontiguousarray(marker).data, digest_size=16).digest() + bytes(str(marker.shape), "ascii")
+        key = content_key(marker)
         if self._cache_key != key:
             self._cache = self._features(marker)
             self._cache_key = key
@@ -185,12 +195,8 @@ class KeypointHomographyMatcher:
         if H is None:
             return None
         if c.guide_radius > 0:
-            second = np.full(len(k1), -1.0)
-            for p in pairs:
-                if len(p) == 2:
-                    second[p[1].queryIdx] = p[1].distance
             g_src, g_dst = guided_matches(k1, d1, k2, d2, apply_homography(H, k1), c.guide_radius,
-                                          c.ratio, second)
+                                          c.ratio, second_distances(pairs, len(k1)))
             if len(g_src) > n:
                 H2, n2 = self._fit(g_src, g_dst, hm, wm)
                 if H2 is not None and n2 > n:
@@ -199,10 +205,9 @@ class KeypointHomographyMatcher:
         # more from their least-squares fit at the marker's far side
         sel = np.linalg.norm(apply_homography(H, src) - dst, axis=1) < 0.5 * c.ransac_thresh
         if sel.sum() >= c.min_inliers:
-            H3, _ = cv2.findHomography(src[sel], dst[sel], 0)
-            if H3 is not None and np.isfinite(H3).all() and abs(H3[2, 2]) > 1e-12 \
-                    and is_plausible_homography(H3 / H3[2, 2], hm, wm):
-                H = H3 / H3[2, 2]
+            H3 = normalised_homography(cv2.findHomography(src[sel], dst[sel], 0)[0])
+            if H3 is not None and is_plausible_homography(H3, hm, wm):
+                H = H3
         return H
 
     def _fit(self, src: np.ndarray, dst: np.ndarray, hm: int, wm: int) -> tuple[np.ndarray | None, int]:
@@ -214,11 +219,9 @@ class KeypointHomographyMatcher:
                 break
             H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, c.ransac_thresh,
                                          maxIters=10000, confidence=0.999)
+            H = normalised_homography(H)
             if H is None or mask is None or int(mask.sum()) < c.min_inliers:
                 break
-            if not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
-                break
-            H = H / H[2, 2]
             inl = mask.ravel().astype(bool)
             if is_plausible_homography(H, hm, wm):
                 return H, int(inl.sum())

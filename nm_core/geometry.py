@@ -49,6 +49,14 @@ def homography_map(H: np.ndarray, h: int, w: int) -> np.ndarray:
     return out
 
 
+def normalised_homography(H: np.ndarray | None) -> np.ndarray | None:
+    """``H / H[2, 2]`` for a ``(3, 3)`` estimate, or None where there is none, it is not
+    finite, or ``H[2, 2]`` vanishes (what OpenCV's estimators can return)."""
+    if H is None or not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
+        return None
+    return H / H[2, 2]
+
+
 def outline_quad(H: np.ndarray, h: int, w: int) -> np.ndarray:
     """The ``h x w`` marker's outline (pixel edges, clockwise from top-left) through ``H``:
     ``(4, 2)``, NaN rows for corners at infinity."""
@@ -131,9 +139,7 @@ def fit_homography(m: np.ndarray, weight: np.ndarray | None = None, stride: int 
                                   confidence=0.999)
     else:
         H, _ = cv2.findHomography(grid[ok], dst[ok], 0)
-    if H is None or not np.isfinite(H).all():
-        return None
-    return H / H[2, 2]
+    return normalised_homography(H)
 
 
 def map_jacobian(m: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Reading and writing images as uint8 RGB arrays, whatever their stored format."""
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -95,3 +96,10 @@ def save_image(path: str | os.PathLike, img: np.ndarray) -> None:
         buf.tofile(p)
     except OSError as e:
         raise OSError(e.errno, f"writing failed ({e.strerror or e})", str(p)) from None
+
+
+def content_key(img: np.ndarray) -> bytes:
+    """A short key of an array's content and shape: what caches of per-marker work (its
+    keypoints, once per video) are keyed by."""
+    return hashlib.blake2b(np.ascontiguousarray(img).data, digest_size=16).digest() \
+        + bytes(str(img.shape), "ascii")

@@ -1,25 +1,30 @@
-"""Dense polish: a classical refinement of any map by optical flow on the rectified marker.
+"""Dense polish: a classical refinement of any map by keypoints and optical flow on the
+rectified marker.
 
-The image is pulled back onto the marker along the map; DIS optical flow (OpenCV) between the
-marker's fine detail and the pulled-back image's gives what misalignment is left (a bend that a
-homography cannot follow, a pixel of drift). The flow is smoothed, weighted by texture and by
-how well it explains the image (flow is only trustworthy where there is detail, and not under an
-occluder): a global cubic surface plus the local average of what it leaves, so a bend carries on
-into untextured parts. It is composed with the map. In a video the last frame's polished map is
-a second start. The polish is kept only where it aligns the fine detail clearly better, so an
-exact homography on a flat poster is not traded for flow noise.
+The image is pulled back onto the marker along the map. Keypoints matched between the marker
+and the pulled-back image say first whether the marker is flat (they all agree with one
+homography: the map is corrected by it, and no flow runs) and otherwise where a bend went, as a
+start beyond flow's reach. DIS optical flow (OpenCV) between the marker's fine detail and the
+pulled-back image's then gives what misalignment is left. The flow is smoothed, weighted by
+texture and by how well it explains the image (flow is only trustworthy where there is detail,
+and not under an occluder): a penalised spline plus the local average of what it leaves, so a
+bend carries on into untextured parts. It is composed with the map. In a video the last
+frame's polished map is a second start. The polish is kept only where it aligns the fine detail
+clearly better, so an exact homography on a flat poster is not traded for flow noise.
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from .classical import guided_matches, second_distances
 from .correspondence import Correspondence
 from .filters import wide_blur
-from .geometry import apply_homography, fit_homography, homography_map, scale_matrix, inside, pixel_grid, resize_map, sample, sample_replicate
+from .geometry import (apply_homography, fit_homography, homography_map, inside, normalised_homography, pixel_grid,
+                       resize_map, sample, sample_replicate, scale_matrix)
+from .images import content_key
 from .matchers import accepts_init
 
 
@@ -146,8 +151,7 @@ _MARKER_KEYPOINTS: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
 def _marker_keypoints(marker: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """SIFT keypoints ``(n, 2)`` and descriptors of the (working-size) marker, remembered for
     the last few markers: a video polishes the same marker every frame."""
-    key = hashlib.blake2b(np.ascontiguousarray(marker).data, digest_size=16).digest() \
-        + bytes(str(marker.shape), "ascii")
+    key = content_key(marker)
     if key not in _MARKER_KEYPOINTS:
         if len(_MARKER_KEYPOINTS) >= 8:
             _MARKER_KEYPOINTS.pop(next(iter(_MARKER_KEYPOINTS)))
@@ -168,8 +172,6 @@ def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, 
     they all agree with one homography the marker is flat, which the alignment error alone
     cannot tell: flow lowers it on a flat marker seen at a slant too, by fitting the slant's
     blur."""
-    from .classical import guided_matches
-
     h, w = marker.shape[:2]
     p1, d1 = _marker_keypoints(marker)
     k2, d2 = cv2.SIFT_create(2000).detectAndCompute(cv2.cvtColor(pulled, cv2.COLOR_RGB2GRAY),
@@ -182,10 +184,7 @@ def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, 
     # near where that puts it, which recovers the matches a repeated detail took out
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
     pairs = [p for p in knn if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
-    second = np.full(len(p1), -1.0)
-    for p in knn:
-        if len(p) == 2:
-            second[p[1].queryIdx] = p[1].distance
+    second = second_distances(knn, len(p1))
     src = p1[[p[0].queryIdx for p in pairs]].reshape(-1, 2)
     dst = p2[[p[0].trainIdx for p in pairs]].reshape(-1, 2)
     near = np.linalg.norm(dst - src, axis=1) < reach
@@ -202,10 +201,10 @@ def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, 
     inl = wt > 0.5
     if inl.sum() < min_matches:
         return None
-    G, _ = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 1.0, maxIters=5000, confidence=0.999)
-    if G is None or not np.isfinite(G).all() or abs(G[2, 2]) < 1e-12:
+    G = normalised_homography(cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 1.0, maxIters=5000,
+                                                 confidence=0.999)[0])
+    if G is None:
         return None
-    G = G / G[2, 2]
     planar = float((np.linalg.norm(apply_homography(G, src[inl]) - dst[inl], axis=1) < 1.0).mean())
     return KeypointOffsets(spline.grid(), int(inl.sum()), planar, G)
 
