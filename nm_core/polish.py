@@ -267,14 +267,15 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
 
     starts = [(m, ms)]
     kp = keypoint_offsets(mk, sample(image, ms), ok, config.reach) if config.reach > 0 else None
-    if kp is not None and kp.matches >= config.planar_matches and kp.planar >= 0.8:
-        # flat: the homography G corrects the map, where it needs correcting at all
+    if kp is not None and kp.matches >= config.planar_matches and kp.planar >= 0.8 \
+            and is_homography_map(m):
+        # flat (the keypoints agree with one homography after a homography): G corrects the
+        # map, where it needs correcting at all. After a dense map (a network's) the same
+        # agreement says nothing about the marker, only that what is left is small.
         corners = np.float64([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
         if np.abs(apply_homography(kp.G, corners) - corners).max() < 1.0:
             return m
-        moved = sample_replicate(ms, apply_homography(kp.G, grid))
-        return _snapped(m, moved, ok, hm, wm) if is_homography_map(m) \
-            else (m + resize_map(moved - ms, hm, wm)).astype(np.float32)
+        return _snapped(m, sample_replicate(ms, apply_homography(kp.G, grid)), ok, hm, wm)
     if kp is not None and start is None:
         # (in a video the last frame's polished map is the better start: the keypoints' field
         # is only as good as their spread, and the last frame's is the bend itself, moved a
