@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from nm_core.geometry import apply_homography
+from nm_core.geometry import marker_corners  # noqa: F401 (part of this module's API)
 
 
 @dataclass(frozen=True)
@@ -23,12 +23,6 @@ class FrameTrack:
     confidence: float
     homography: list | None
     corners: list | None
-
-
-def marker_corners(H: np.ndarray, hm: int, wm: int) -> np.ndarray:
-    """The four outer corners ``(4, 2)`` of an ``hm x wm`` marker (pixel edges) through ``H``."""
-    c = np.float64([[0, 0], [wm, 0], [wm, hm], [0, hm]]) - 0.5
-    return apply_homography(H, c)
 
 
 def map_corners(m: np.ndarray, H: np.ndarray) -> np.ndarray | None:

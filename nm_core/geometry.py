@@ -57,11 +57,14 @@ def normalised_homography(H: np.ndarray | None) -> np.ndarray | None:
     return H / H[2, 2]
 
 
-def outline_quad(H: np.ndarray, h: int, w: int) -> np.ndarray:
-    """The ``h x w`` marker's outline (pixel edges, clockwise from top-left) through ``H``:
-    ``(4, 2)``, NaN rows for corners at infinity."""
-    c = np.float64([[0, 0], [w, 0], [w, h], [0, h]]) - 0.5
-    return apply_homography(H, c)
+def marker_corners(H: np.ndarray, hm: int, wm: int) -> np.ndarray:
+    """The four outer corners ``(4, 2)`` of an ``hm x wm`` marker (pixel edges, clockwise from
+    top-left) through ``H``; NaN rows for corners at infinity."""
+    return apply_homography(H, _edge_corners(hm, wm))
+
+
+def _edge_corners(h: int, w: int) -> np.ndarray:
+    return np.float64([[0, 0], [w, 0], [w, h], [0, h]]) - 0.5
 
 
 def is_plausible_homography(H: np.ndarray, h: int, w: int, min_area: float = 64.0,
@@ -70,7 +73,8 @@ def is_plausible_homography(H: np.ndarray, h: int, w: int, min_area: float = 64.
     unmirrored quad of at least ``min_area`` px^2, nowhere near the horizon (the local area
     scale at the corners varies by at most ``max_stretch``). A fit to matches along a line
     or on a repeated pattern is often none of these."""
-    q = outline_quad(H, h, w)
+    c = _edge_corners(h, w)
+    q = apply_homography(H, c)
     if not np.isfinite(q).all():
         return False
     e = np.roll(q, -1, 0) - q
@@ -80,7 +84,7 @@ def is_plausible_homography(H: np.ndarray, h: int, w: int, min_area: float = 64.
         return False
     # a homography's area scale at x is det(H) / d(x)^3, d its projective denominator (one
     # sign over a convex quad that does not cross the horizon)
-    d = np.abs((np.float64([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]]) - [0.5, 0.5, 0]) @ H[2])
+    d = np.abs(c @ H[2, :2] + H[2, 2])
     return bool(d.max() ** 3 <= max_stretch * d.min() ** 3)
 
 
