@@ -6,7 +6,9 @@ marker's working grid, so that what is left for the network is a small, local re
 residual is then composed with the start at full resolution. The start is the caller's
 map (video tracking), a classical homography (``neural``), or the network's own global
 match, fitted by RANSAC (``neural-only``). Each further pass rectifies along the dense
-map of the previous one.
+map of the previous one, on a finer grid: the network's error is about the same number of
+working pixels at any grid size, so once the first pass has brought the residual within its
+reach, a pass at twice the size halves it in image pixels.
 
 The answer is the candidate that best explains the image: the start, each pass's dense map,
 and the homography fitted to the last one (which averages the network's per-pixel noise
@@ -17,6 +19,7 @@ An exact classical start therefore stays exact; a bend or a start that is off is
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -31,6 +34,30 @@ from .geometry import (apply_homography, fit_homography, homography_map, inside,
 from .polish import fine_detail
 
 DEFAULT_WEIGHTS = "markernet_small.pt"
+
+
+@dataclass(frozen=True)
+class RefinePass:
+    """One refinement pass: the working grid at ``scale`` times the model's ``work_size``,
+    ``iters`` GRU iterations (None: the model's own)."""
+
+    scale: float = 1.0
+    iters: int | None = None
+
+
+# The first pass takes the start's residual (up to tens of pixels), the second, from its
+# dense map, refines at twice the size, where 4 iterations do as well as 8.
+DEFAULT_PASSES = (RefinePass(1.0), RefinePass(2.0, 4))
+
+
+MAX_PASS_SIDE = 1024   # the all-pairs correlation grows with the fourth power of the side
+
+
+def pass_size(work_size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """``work_size`` ``(h, w)`` scaled (to at most ``MAX_PASS_SIDE`` on the long side),
+    rounded to multiples of 8."""
+    scale = min(scale, max(1.0, MAX_PASS_SIDE / max(work_size)))
+    return tuple(max(8, 8 * round(v * scale / 8)) for v in work_size)
 
 
 def default_weights() -> Path:
@@ -87,12 +114,12 @@ class NeuralMatcher:
 
     weights: a checkpoint path (default: the shipped weights). start: ``"sift-h"`` to
     begin from SIFT+H where it finds the marker, or None for the network alone.
-    passes: refinement passes (each rectifies along the previous answer).
+    passes: the refinement passes (each rectifies along the previous answer).
     """
 
     def __init__(self, weights: str | os.PathLike | None = None, start: str | None = "sift-h",
-                 device: str | torch.device = "cpu", iters: int | None = None,
-                 name: str = "neural", passes: int = 2):
+                 device: str | torch.device = "cpu", name: str = "neural",
+                 passes: tuple[RefinePass, ...] = DEFAULT_PASSES):
         from .model.checkpoint import CheckpointError, load_model
 
         self.device = torch.device(device)
@@ -101,7 +128,8 @@ class NeuralMatcher:
                                   "`nm_core train` and pass its best.pt as weights")
         self.model, _ = load_model(weights or default_weights(), map_location=self.device)
         self.model.to(self.device).eval()
-        self.iters = iters or self.model.cfg.iters
+        if not passes:
+            raise ValueError("NeuralMatcher needs at least one refinement pass")
         self.passes = passes
         self.name = name
         self.start = None
@@ -134,10 +162,11 @@ class NeuralMatcher:
 
     @torch.no_grad()
     def refine(self, marker: np.ndarray, image: np.ndarray, H0: np.ndarray,
-               prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               prev: np.ndarray | None = None, step: RefinePass = RefinePass()
+               ) -> tuple[np.ndarray, np.ndarray]:
         """One pass from the start ``H0`` (or along the dense map ``prev``, ``(hm, wm, 2)``).
         Returns ``(map (hm, wm, 2), visibility (hm, wm))``."""
-        size = self.model.cfg.work_size
+        size = pass_size(self.model.cfg.work_size, step.scale)
         h, w = size
         hm, wm = marker.shape[:2]
         if prev is None:
@@ -145,7 +174,8 @@ class NeuralMatcher:
         else:
             mk, rect = resize_image(marker, size), rectify_along(image, prev, size)
         ident = torch.from_numpy(pixel_grid(h, w, np.float32)).permute(2, 0, 1)[None].to(self.device)
-        out = self.model(to_tensor(mk, self.device), to_tensor(rect, self.device), ident, self.iters)
+        out = self.model(to_tensor(mk, self.device), to_tensor(rect, self.device), ident,
+                         step.iters or self.model.cfg.iters)
         delta = (out.maps[-1] - ident)[0].permute(1, 2, 0).cpu().numpy()
         vis = torch.sigmoid(out.visibility[-1][0, 0]).cpu().numpy()
         # The residual, upsampled to marker pixels, displaces where the start is read.
@@ -170,8 +200,8 @@ class NeuralMatcher:
         cands, m = [homography_map(H0, hm, wm)], None
         if Hc is not None and H0 is not Hc:  # a warm start: the classical answer competes too
             cands.append(homography_map(Hc, hm, wm))
-        for _ in range(self.passes):
-            m, conf = self.refine(marker, image, H0, m)
+        for step in self.passes:
+            m, conf = self.refine(marker, image, H0, m, step)
             cands.append(m)
         Hf = fit_homography(m, conf)
         if Hf is not None:

@@ -49,6 +49,9 @@ class TrainConfig:
     marker_size: tuple[int, int] = (240, 320)
     warp_kinds: tuple[str, ...] = ("affine", "homography", "tps", "tps")   # bends twice as often
     p_sed: float = 0.2               # share of steps on posed pairs with L_SED (paper's L_all)
+    p_fine: float = 0.0              # share of steps in the fine pass's regime (fine_sample)
+    fine_scale: float = 2.0          # its grid, times work_size (NeuralMatcher's second pass)
+    fine_noise: tuple[float, float] = (0.5, 12.0)   # its start's error, RMS in its pixels: U(a, b)
     w_sed: float = 0.1               # L_SED weight (it is in pixels, like L_syn, but noisier)
     sed_cap: float = 20.0            # robust cap of the SED per pixel, working pixels
     sfm: str | None = None           # COLMAP project or MegaDepth root; None: synthetic posed pairs
@@ -70,13 +73,16 @@ TRAIN_PRESETS = {
     # The shipped default: a few thousand steps on a 2-core CPU, which buys the refinement
     # of a rectified start and a coarse global match (see README).
     "cpu-small": TrainConfig(steps=2000, lr=2.5e-4),
+    # Fine-tuning cpu-small (--init) for its second pass too: half the steps at twice the grid.
+    "cpu-small-fine": TrainConfig(steps=1800, lr=1.5e-4, p_fine=0.5, p_sed=0.15),
     # The paper's hyper-parameters, for GPU users.
     "paper": TrainConfig(model=MODEL_PRESETS["paper"], steps=100_000, batch=12, lr=1e-4,
                          weight_decay=5e-5, val_every=2000, ckpt_every=1000, workers=8,
                          marker_size=(480, 640)),
     # For tests: seconds per step.
     "tiny": TrainConfig(model=TINY_MODEL, steps=6, batch=2, val_every=3, val_pairs=4, p_sed=0.3,
-                        ckpt_every=2, workers=0, threads=1, image_size=(96, 128), marker_size=(48, 64)),
+                        p_fine=0.3, ckpt_every=2, workers=0, threads=1, image_size=(96, 128),
+                        marker_size=(48, 64)),
 }
 
 
@@ -103,9 +109,14 @@ def perturbed_homography(gt: np.ndarray, valid: np.ndarray, rng: np.random.Gener
     return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
 
 
-def sed_step(cfg: TrainConfig, step: int) -> bool:
-    """Whether training step ``step`` uses posed pairs (L_SED) instead of FlyingMarkers."""
-    return cfg.p_sed > 0 and np.random.default_rng([cfg.seed, step, 3]).random() < cfg.p_sed
+def step_kind(cfg: TrainConfig, step: int) -> str:
+    """What training step ``step`` trains on: ``"sed"`` (posed pairs, L_SED), ``"fine"``
+    (FlyingMarkers in the fine pass's regime) or ``"flying"`` (FlyingMarkers from a
+    perturbed homography)."""
+    if cfg.p_sed <= 0 and cfg.p_fine <= 0:
+        return "flying"
+    u = np.random.default_rng([cfg.seed, step, 3]).random()
+    return "sed" if u < cfg.p_sed else "fine" if u < cfg.p_sed + cfg.p_fine else "flying"
 
 
 def _img(a: np.ndarray) -> torch.Tensor:
@@ -169,7 +180,8 @@ class PosedSource:
 
 class FlyingMarkersStream(Dataset):
     """Sample ``index`` of the training stream: a FlyingMarkers pair rectified by a perturbed
-    start, or a posed pair on the steps that ``sed_step`` picks (a batch never mixes them)."""
+    start, or as the fine pass sees it, or a posed pair, as ``step_kind`` picks for its step
+    (a batch never mixes them)."""
 
     def __init__(self, cfg: TrainConfig, seed: int):
         self.cfg, self.seed = cfg, seed
@@ -185,10 +197,13 @@ class FlyingMarkersStream(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, index, 1])
-        if self.posed is not None and sed_step(self.cfg, index // self.cfg.batch):
+        kind = step_kind(self.cfg, index // self.cfg.batch)
+        if kind == "sed" and self.posed is not None:
             return self.posed(rng, self.seed, index)
         scfg = self.synth[int(rng.choice(len(self.synth), p=self.probs))]
         p = make_pair(self.pool, scfg, self.seed, index)
+        if kind == "fine":
+            return fine_sample(p, rng, self.cfg.model.work_size, self.cfg.fine_scale, self.cfg.fine_noise)
         return flying_sample(p, perturbed_homography(p.map, p.valid, rng, self.cfg.init_jitter),
                              self.cfg.model.work_size)
 
@@ -211,6 +226,66 @@ def flying_sample(p, H0: np.ndarray, size: tuple[int, int]) -> dict[str, torch.T
     return {"marker": _img(mk), "rect": _img(rect), "M": torch.from_numpy(M).float(),
             "target": t(target), "valid": torch.from_numpy(valid),
             "image": _img(resize_image(p.image, size)), "gmap": t(gmap.astype(np.float32))}
+
+
+def smooth_field(rng: np.random.Generator, h: int, w: int, rms: float,
+                 max_slope: float = 0.5) -> np.ndarray:
+    """A random smooth displacement ``(h, w, 2)`` of RMS ``rms``: two octaves of noise on
+    coarse grids, upsampled bicubically (a network's residual error is smooth at 1/8). Scaled
+    down where needed so that no derivative exceeds ``max_slope``: x + d(x) then never
+    folds, and it can be inverted."""
+    d = np.zeros((h, w, 2), np.float32)
+    for cells in (3, 6):
+        c = rng.normal(0, 1, (cells, cells + 1, 2)).astype(np.float32)
+        d += cv2.resize(c, (w, h), interpolation=cv2.INTER_CUBIC)
+    d *= np.float32(rms / max(float(np.sqrt((d ** 2).sum(-1).mean())), 1e-6))
+    gy, gx = np.gradient(d, axis=(0, 1))
+    slope = float(np.sqrt(gx ** 2 + gy ** 2).max())
+    return d * np.float32(min(1.0, max_slope / max(slope, 1e-6)))
+
+
+def inverse_displacement(d: np.ndarray, iters: int = 12) -> np.ndarray:
+    """The points ``t`` ``(h, w, 2)`` with ``t + d(t) = x`` at every pixel ``x`` of a
+    displacement ``d`` ``(h, w, 2)`` whose slope is below 1 (a contraction, so the fixed-point
+    iteration ``t = x - d(t)`` converges)."""
+    from .geometry import pixel_grid, sample_replicate
+
+    g = pixel_grid(*d.shape[:2], np.float32)
+    t = g.copy()
+    for _ in range(iters):
+        t = g - sample_replicate(d, t)
+    return t
+
+
+def fine_sample(p, rng: np.random.Generator, size: tuple[int, int], scale: float,
+                noise: tuple[float, float]) -> dict[str, torch.Tensor]:
+    """A FlyingMarkers pair ``p`` as the second pass sees it: on the grid ``scale`` times
+    ``size``, the image rectified along a dense start a few pixels off (the truth displaced
+    by a smooth field ``d``: start(x) = truth(x + d(x))), cropped to ``size`` at random.
+
+    The target of crop pixel x is the t with t + d(t) = x, in crop pixels; ``px`` is the
+    image pixels per crop pixel (for validation in image pixels)."""
+    from .geometry import inside, pixel_grid, resize_map, sample, sample_replicate
+    from .neural import pass_size
+
+    h, w = size
+    H2, W2 = pass_size(size, scale)
+    truth = resize_map(np.nan_to_num(p.map, nan=-1e4), H2, W2)
+    valid = cv2.resize(p.valid.astype(np.float32), (W2, H2), interpolation=cv2.INTER_AREA) > 0.99
+    d = smooth_field(rng, H2, W2, rng.uniform(*noise))
+    g = pixel_grid(H2, W2, np.float32)
+    start = sample_replicate(truth, g + d)
+    t = inverse_displacement(d)
+    y0, x0 = int(rng.integers(0, H2 - h + 1)), int(rng.integers(0, W2 - w + 1))
+    win = (slice(y0, y0 + h), slice(x0, x0 + w))
+    s = start[win]
+    gy, gx = np.gradient(truth[win], axis=(0, 1))
+    px = np.sqrt(np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0])).astype(np.float32)
+    ok = valid[win] & inside(s, *p.image.shape[:2]) & inside(truth[win], *p.image.shape[:2])
+    target = (t[win] - np.float32([x0, y0])).astype(np.float32)
+    return {"marker": _img(resize_image(p.marker, (H2, W2))[win]), "rect": _img(sample(p.image, s)),
+            "target": torch.from_numpy(target).permute(2, 0, 1), "valid": torch.from_numpy(ok),
+            "px": torch.from_numpy(np.nan_to_num(px))}
 
 
 class IndexRange(torch.utils.data.Sampler):
@@ -236,14 +311,23 @@ def grid(b: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def validate(model: MarkerNet, batches: list[dict]) -> dict[str, float]:
     """PCK-1/3 in image pixels of the start and of the refinement; PCK-8 of the global
-    match at the working size (what its RANSAC start needs)."""
+    match at the working size (what its RANSAC start needs); and, on fine-pass batches
+    (those with ``px``), PCK-1/3 of the fine pass. ``score`` is the mean of PCK-1 and PCK-3
+    over the regimes validated."""
     model.eval()
-    hits = {k: 0.0 for k in ("pck1_start", "pck3_start", "pck1", "pck3", "pck8_global")}
-    n = 0.0
+    keys = ("pck1_start", "pck3_start", "pck1", "pck3", "pck8_global", "pck1_fine", "pck3_fine")
+    hits = {k: 0.0 for k in keys}
+    n = n_fine = 0.0
     for b in batches:
         v = b["valid"]
-        truth = warp_points(b["M"], b["target"])
         out = model(b["marker"], b["rect"], grid(b))
+        if "px" in b:
+            epe = ((out.maps[-1] - b["target"]).norm(dim=1) * b["px"])[v]
+            hits["pck1_fine"] += float((epe < 1).sum())
+            hits["pck3_fine"] += float((epe < 3).sum())
+            n_fine += float(v.sum())
+            continue
+        truth = warp_points(b["M"], b["target"])
         for name, m in (("start", grid(b)), ("", out.maps[-1])):
             epe = (warp_points(b["M"], m) - truth).norm(dim=1)[v]
             hits[f"pck1{name and '_' + name}"] += float((epe < 1).sum())
@@ -252,8 +336,12 @@ def validate(model: MarkerNet, batches: list[dict]) -> dict[str, float]:
         hits["pck8_global"] += float(((g.maps[0] - b["gmap"]).norm(dim=1)[v] < 8).sum())
         n += float(v.sum())
     model.train()
-    res = {k: x / max(n, 1) for k, x in hits.items()}
+    res = {k: x / max(n_fine if k.endswith("_fine") else n, 1) for k, x in hits.items()}
     res["score"] = 0.5 * (res["pck1"] + res["pck3"])
+    if n_fine:
+        res["score"] = 0.5 * (res["score"] + 0.5 * (res["pck1_fine"] + res["pck3_fine"]))
+    else:
+        del res["pck1_fine"], res["pck3_fine"]
     return res
 
 
@@ -283,6 +371,8 @@ class Objective(torch.nn.Module):
             out = self.model(b["marker"], b["rect"], grid(b))
             loss = sequence_l1_loss(out.maps[1:], b["target"], b["valid"], cfg.gamma)
             loss = loss + cfg.w_vis * visibility_loss(out.visibility[-1], b["valid"])
+            if "image" not in b:   # a fine-pass crop: no unrectified pair to match globally
+                return loss
             # The global match, for starts without a classical homography (neural-only).
             g = self.model(b["marker"], b["image"], iters=0)
             loss = loss + cfg.w_match * match_loss(g.match_logits, b["gmap"], b["valid"],
@@ -293,11 +383,16 @@ class Objective(torch.nn.Module):
 
 def validation_set(cfg: TrainConfig, device: str = "cpu") -> list[dict[str, torch.Tensor]]:
     """The run's fixed validation batches: ``cfg.val_pairs`` FlyingMarkers samples (photometric
-    "default", no posed pairs) from the seed ``cfg.seed + 10000``, in batches of 8."""
-    ds = FlyingMarkersStream(replace(cfg, photometric=(("default", 1.0),), p_sed=0.0), cfg.seed + 10_000)
-    items = [ds[i] for i in range(cfg.val_pairs)]
+    "default", no posed pairs) from the seed ``cfg.seed + 10000``, in batches of 8; as many
+    again in the fine pass's regime where the run trains it."""
+    vcfg = replace(cfg, photometric=(("default", 1.0),), p_sed=0.0, p_fine=0.0)
+    ds = FlyingMarkersStream(vcfg, cfg.seed + 10_000)
+    sets = [[ds[i] for i in range(cfg.val_pairs)]]
+    if cfg.p_fine > 0:
+        fine = FlyingMarkersStream(replace(vcfg, p_fine=1.0), cfg.seed + 10_000)
+        sets.append([fine[i] for i in range(cfg.val_pairs)])
     return [{k: torch.stack([it[k] for it in items[i:i + 8]]).to(device) for k in items[0]}
-            for i in range(0, len(items), 8)]
+            for items in sets for i in range(0, len(items), 8)]
 
 
 def plot_curve(log: list[dict], path: Path) -> None:
@@ -307,15 +402,19 @@ def plot_curve(log: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    for sed, label in ((False, "L_syn + visibility"), (True, "L_SED (weighted)")):
-        rows = [r for r in log if r.get("sed", False) == sed]
+    kind = lambda r: "sed" if r.get("sed") else "fine" if r.get("fine") else "flying"
+    for k, label in (("flying", "L_syn + visibility"), ("fine", "fine pass (its pixels)"),
+                     ("sed", "L_SED (weighted)")):
+        rows = [r for r in log if kind(r) == k]
         if rows:
             ax[0].plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=0.6, label=label)
     ax[0].set(xlabel="step", ylabel="training loss", yscale="log", title="training loss")
     ax[0].legend(fontsize=8)
     val = [r for r in log if "pck3" in r]
-    for k in ("pck1", "pck3", "pck3_start", "pck8_global"):
-        ax[1].plot([r["step"] for r in val], [r[k] for r in val], marker="o", ms=3, label=k)
+    for k in ("pck1", "pck3", "pck3_start", "pck8_global", "pck1_fine", "pck3_fine"):
+        pts = [(r["step"], r[k]) for r in val if k in r]
+        if pts:
+            ax[1].plot(*zip(*pts), marker="o", ms=3, label=k)
     ax[1].set(xlabel="step", ylabel="validation PCK", ylim=(0, 1), title="validation")
     ax[1].legend(fontsize=8)
     fig.tight_layout()
@@ -415,7 +514,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
             rate = model_steps / (time.time() - t0)
             bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{rate:.2f} step/s")
             bar.update(1)
-            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], "sed": "F" in b}
+            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], "sed": "F" in b, "fine": "px" in b}
             if step % cfg.val_every == 0 or step == cfg.steps:
                 rec.update(validate(model, val))
                 if rec["score"] > best["score"]:

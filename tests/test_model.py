@@ -133,3 +133,17 @@ def test_points_on_the_horizon_stay_finite_under_the_sed_loss():
     loss = sed_loss(warp_points(M, pts), F_, cap=20.0)
     loss.backward()
     assert torch.isfinite(loss) and torch.isfinite(m.grad).all()
+
+
+def test_step_kinds_take_their_shares_and_tiny_runs_all_three():
+    from nm_core.train import step_kind
+
+    cfg = dataclasses.replace(TRAIN_PRESETS["cpu-small"], p_sed=0.2, p_fine=0.5)
+    kinds = [step_kind(cfg, s) for s in range(4000)]
+    assert abs(kinds.count("sed") / 4000 - 0.2) < 0.03
+    assert abs(kinds.count("fine") / 4000 - 0.5) < 0.03
+    assert {step_kind(TRAIN_PRESETS["tiny"], s) for s in range(TRAIN_PRESETS["tiny"].steps)} \
+        == {"sed", "fine", "flying"}
+    # without either share every step is a plain FlyingMarkers step, as before
+    plain = dataclasses.replace(cfg, p_sed=0.0, p_fine=0.0)
+    assert {step_kind(plain, s) for s in range(100)} == {"flying"}

@@ -92,3 +92,63 @@ def test_the_shipped_weights_are_the_default():
     from nm_core.matchers import default_method
 
     assert default_method() == "neural" and nm_core.load_matcher().name == "neural"
+
+
+def test_pass_grids_are_multiples_of_eight_and_capped():
+    from nm_core.neural import MAX_PASS_SIDE, pass_size
+
+    assert pass_size((192, 256), 1.0) == (192, 256)
+    assert pass_size((192, 256), 2.0) == (384, 512)
+    assert pass_size((190, 250), 1.5) == (288, 376)
+    assert max(pass_size((480, 640), 2.0)) <= MAX_PASS_SIDE
+    assert pass_size((480, 640), 2.0)[0] % 8 == 0
+
+
+def test_the_fine_pass_target_puts_each_marker_pixel_on_itself():
+    """The second pass's training crops: at twice the grid, along a start displaced by a
+    smooth field, the target of every visible pixel reads that marker pixel back."""
+    from nm_core.geometry import sample
+    from nm_core.train import fine_sample
+
+    p = make_pair(ImagePool("builtin:test"), config_for("none", (480, 640), (240, 320)), 3, 1)
+    s = fine_sample(p, np.random.default_rng(0), (192, 256), 2.0, (8.0, 8.1))
+    marker, rect = (s[k].permute(1, 2, 0).numpy() for k in ("marker", "rect"))
+    target, valid = s["target"].permute(1, 2, 0).numpy(), s["valid"].numpy()
+    assert marker.shape == rect.shape == (192, 256, 3) and valid.mean() > 0.5
+    seen = valid & (target.min(-1) > 1) & (target[..., 0] < 254) & (target[..., 1] < 190)
+    at_target = np.abs(sample(rect, target) - marker)[seen].mean()
+    at_start = np.abs(rect - marker)[seen].mean()
+    # (the crop's edge reads targets outside it: those are left out)
+    assert at_target < 0.005 and at_target < 0.1 * at_start, (at_target, at_start)
+    assert 0.2 < float(s["px"][valid].mean()) < 2.0
+
+
+def test_a_smooth_displacement_is_inverted_exactly():
+    from nm_core.geometry import pixel_grid, sample_replicate
+    from nm_core.train import inverse_displacement, smooth_field
+
+    d = smooth_field(np.random.default_rng(4), 192, 256, 12.0)
+    assert np.sqrt((d ** 2).sum(-1).mean()) > 3   # the slope cap leaves a real displacement
+    t = inverse_displacement(d)
+    residual = np.linalg.norm(t + sample_replicate(d, t) - pixel_grid(192, 256), axis=-1)
+    assert residual.max() < 0.05
+
+
+@pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
+def test_the_fine_pass_sharpens_a_bend():
+    """The second pass at twice the grid: the network's error is about as many working
+    pixels at any size, so halving them brings more of a bend within a pixel than a second
+    pass at the first one's size does."""
+    from dataclasses import replace
+
+    from nm_core.metrics import endpoint_error, pck
+    from nm_core.neural import NeuralMatcher, RefinePass
+    from nm_core.synth.warps import WarpConfig
+
+    cfg = replace(config_for("default", (480, 640)), warp=WarpConfig(kinds=("tps",)))
+    pairs = [make_pair(ImagePool("builtin:test"), cfg, 5, i) for i in range(3)]
+    score = lambda m: np.mean([pck(endpoint_error(m.match(p.marker, p.image).map, p.map), p.valid, 1)
+                               for p in pairs])
+    coarse = score(NeuralMatcher(passes=(RefinePass(1.0), RefinePass(1.0))))
+    fine = score(NeuralMatcher())
+    assert fine > coarse + 0.05, (fine, coarse)
