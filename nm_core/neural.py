@@ -13,8 +13,9 @@ reach, a pass at twice the size halves it in image pixels.
 The answer is the candidate that best explains the image: the start, each pass's dense map,
 and the homography fitted to the last one (which averages the network's per-pixel noise
 away on flat markers) are scored by how well the image, pulled back along each, matches
-the marker's fine detail (high-pass, so that lighting does not count), and the best wins.
-An exact classical start therefore stays exact; a bend or a start that is off is fixed.
+the marker's fine detail (high-pass, so that lighting does not count). The simpler candidate
+wins unless a richer one aligns clearly better (``NeuralMatcher.select``): an exact classical
+start therefore stays exact; a bend or a start that is off is fixed.
 """
 from __future__ import annotations
 
@@ -115,11 +116,16 @@ class NeuralMatcher:
     weights: a checkpoint path (default: the shipped weights). start: ``"sift-h"`` to
     begin from SIFT+H where it finds the marker, or None for the network alone.
     passes: the refinement passes (each rectifies along the previous answer).
+    fit_margin, dense_margin: how much better (a share of the alignment error) the
+    homography fitted to the network's map, and a dense map, must align than the simpler
+    candidate to be chosen (``select``; set on a FlyingMarkers validation set of 60 pairs
+    and the Oxford sets).
     """
 
     def __init__(self, weights: str | os.PathLike | None = None, start: str | None = "sift-h",
                  device: str | torch.device = "cpu", name: str = "neural",
-                 passes: tuple[RefinePass, ...] = DEFAULT_PASSES):
+                 passes: tuple[RefinePass, ...] = DEFAULT_PASSES, fit_margin: float = 0.02,
+                 dense_margin: float = 0.08):
         from .model.checkpoint import CheckpointError, load_model
 
         self.device = torch.device(device)
@@ -131,6 +137,7 @@ class NeuralMatcher:
         if not passes:
             raise ValueError("NeuralMatcher needs at least one refinement pass")
         self.passes = passes
+        self.fit_margin, self.dense_margin = fit_margin, dense_margin
         self.name = name
         self.start = None
         if start is not None:
@@ -185,6 +192,25 @@ class NeuralMatcher:
         conf = cv2.resize(vis, (wm, hm), interpolation=cv2.INTER_LINEAR)
         return m.astype(np.float32), conf
 
+    def select(self, marker: np.ndarray, image: np.ndarray, mask: np.ndarray,
+               starts: list[np.ndarray], fitted: list[np.ndarray], dense: list[np.ndarray]
+               ) -> np.ndarray:
+        """The candidate map ``(hm, wm, 2)`` that best aligns the image with the marker over
+        ``mask``, with a preference for the simpler: the best start is kept unless the
+        homography fitted to the network's map aligns ``fit_margin`` better, and that one
+        unless a dense map aligns ``dense_margin`` better. A dense map has thousands of
+        parameters to fit blur and noise with: on the Oxford scenes the fine pass's map
+        aligned 3% better than the exact homography while 1 to 3 px off it."""
+        scored = lambda group: min(((alignment_error(marker, image, c, mask), i, c)
+                                    for i, c in enumerate(group)), key=lambda t: t[:2])
+        best_err, _, best = scored(starts)
+        for group, margin in ((fitted, self.fit_margin), (dense, self.dense_margin)):
+            if group:
+                e, _, c = scored(group)
+                if e < (1 - margin) * best_err:
+                    best_err, best = e, c
+        return best
+
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         """As every matcher; ``init`` is an optional ``(Hm, Wm, 2)`` starting map (warm start;
         the classical answer, when configured, is then one more candidate). Without one, the
@@ -197,21 +223,20 @@ class NeuralMatcher:
             H0 = Hc if Hc is not None else self.global_homography(marker, image)
         if H0 is None:
             return Correspondence.failed(hm, wm)
-        cands, m = [homography_map(H0, hm, wm)], None
+        starts, dense, m = [homography_map(H0, hm, wm)], [], None
         if Hc is not None and H0 is not Hc:  # a warm start: the classical answer competes too
-            cands.append(homography_map(Hc, hm, wm))
+            starts.append(homography_map(Hc, hm, wm))
         for step in self.passes:
             m, conf = self.refine(marker, image, H0, m, step)
-            cands.append(m)
+            dense.append(m)
         Hf = fit_homography(m, conf)
-        if Hf is not None:
-            cands.append(homography_map(Hf, hm, wm))
+        fitted = [homography_map(Hf, hm, wm)] if Hf is not None else []
         # Scored on the pixels every candidate puts inside the image and the network sees.
         mask = conf >= 0.5
-        for c in cands:
+        for c in starts + dense + fitted:
             mask &= inside(c, H, W)
         mask = cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
         if mask.sum() >= 64:
-            m = min(cands, key=lambda c: alignment_error(marker, image, c, mask))
+            m = self.select(marker, image, mask, starts, fitted, dense)
         conf = (conf * inside(m, H, W)).astype(np.float32)
         return Correspondence(m.astype(np.float32), conf, fit_homography(m, conf))

@@ -152,3 +152,21 @@ def test_the_fine_pass_sharpens_a_bend():
     coarse = score(NeuralMatcher(passes=(RefinePass(1.0), RefinePass(1.0))))
     fine = score(NeuralMatcher())
     assert fine > coarse + 0.05, (fine, coarse)
+
+
+def test_the_simpler_candidate_wins_unless_a_richer_one_aligns_clearly_better(tiny_weights, monkeypatch):
+    import nm_core.neural as neural
+
+    m = neural.NeuralMatcher(tiny_weights, start=None)
+    start, fitted, dense = (np.full((4, 4, 2), v, np.float32) for v in (0.0, 1.0, 2.0))
+    errors = {}
+    monkeypatch.setattr(neural, "alignment_error", lambda mk, im, c, mask: errors[float(c[0, 0, 0])])
+    pick = lambda: float(m.select(None, None, None, [start], [fitted], [dense])[0, 0, 0])
+    errors.update({0.0: 10.0, 1.0: 9.9, 2.0: 9.5})   # 1% and 5% better: the start stays
+    assert pick() == 0.0
+    errors.update({1.0: 9.7, 2.0: 9.5})              # the fit 3% better; the dense map not 8% on it
+    assert pick() == 1.0
+    errors.update({1.0: 9.7, 2.0: 8.0})              # the dense map clearly better
+    assert pick() == 2.0
+    errors.update({1.0: 11.0, 2.0: 9.1})             # a worse fit is skipped, the dense map judged on the start
+    assert pick() == 2.0
