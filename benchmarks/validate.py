@@ -2,6 +2,8 @@
 so that runs validated on different seeds can be compared on one set.
 
     python benchmarks/validate.py runs/small/best.pt runs/tuned/best.pt [--preset cpu-small] [--seed 1]
+
+A preset that trains the fine pass (``p_fine``) also scores it (the fine columns).
 """
 from __future__ import annotations
 
@@ -23,14 +25,16 @@ def main() -> None:
     cfg = replace(TRAIN_PRESETS[a.preset], seed=a.seed)
     val = validation_set(cfg)
     print(f"validation set of preset {a.preset}, seed {a.seed} ({cfg.val_pairs} pairs)")
-    print("| weights | PCK-1 | PCK-3 | start PCK-1 | start PCK-3 | global PCK-8 |")
-    print("|---|---|---|---|---|---|")
+    fine = cfg.p_fine > 0
+    print("| weights | PCK-1 | PCK-3 | start PCK-1 | start PCK-3 | global PCK-8 |"
+          + (" fine PCK-1 | fine PCK-3 |" if fine else ""))
+    print("|---|---|---|---|---|---|" + ("---|---|" if fine else ""))
     for w in a.weights:
         model, _ = load_model(w)
         with torch.no_grad():
             r = validate(model.eval(), val)
         print(f"| {w} | {r['pck1']:.3f} | {r['pck3']:.3f} | {r['pck1_start']:.3f} | {r['pck3_start']:.3f} "
-              f"| {r['pck8_global']:.3f} |")
+              f"| {r['pck8_global']:.3f} |" + (f" {r['pck1_fine']:.3f} | {r['pck3_fine']:.3f} |" if fine else ""))
 
 
 if __name__ == "__main__":
