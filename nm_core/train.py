@@ -26,7 +26,7 @@ from .losses import match_loss, sed_loss, sequence_l1_loss, visibility_loss
 from .model import MODEL_PRESETS, MarkerNet, ModelConfig
 from .model.checkpoint import config_to_dict, load_model, save_model
 from .model.network import identity_map, warp_points
-from .neural import refinement_inputs, resize_image
+from .neural import pass_size, refinement_inputs, resize_image
 from .synth import ImagePool, make_pair
 from .synth.flyingmarkers import config_for
 from .synth.warps import WarpConfig
@@ -198,7 +198,7 @@ class FlyingMarkersStream(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, index, 1])
         kind = step_kind(self.cfg, index // self.cfg.batch)
-        if kind == "sed" and self.posed is not None:
+        if kind == "sed":
             return self.posed(rng, self.seed, index)
         scfg = self.synth[int(rng.choice(len(self.synth), p=self.probs))]
         p = make_pair(self.pool, scfg, self.seed, index)
@@ -266,7 +266,6 @@ def fine_sample(p, rng: np.random.Generator, size: tuple[int, int], scale: float
     The target of crop pixel x is the t with t + d(t) = x, in crop pixels; ``px`` is the
     image pixels per crop pixel (for validation in image pixels)."""
     from .geometry import inside, pixel_grid, resize_map, sample, sample_replicate
-    from .neural import pass_size
 
     h, w = size
     H2, W2 = pass_size(size, scale)
