@@ -41,10 +41,11 @@ def main() -> None:
     print("| passes (scale x iterations) | PCK-1 | PCK-3 | network s / pair |")
     print("|---|---|---|---|")
     for plan in plans:
+        passes = parse(plan)
         hits, t0 = [], time.perf_counter()
         for r, H0 in starts:
             m = None
-            for step in parse(plan):
+            for step in passes:
                 m, _ = nm.refine(r.marker, r.image, H0, m, step)
             e = endpoint_error(m, r.map)
             hits.append((pck(e, r.valid, 1), pck(e, r.valid, 3)))

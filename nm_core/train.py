@@ -265,7 +265,7 @@ def fine_sample(p, rng: np.random.Generator, size: tuple[int, int], scale: float
 
     The target of crop pixel x is the t with t + d(t) = x, in crop pixels; ``px`` is the
     image pixels per crop pixel (for validation in image pixels)."""
-    from .geometry import inside, pixel_grid, resize_map, sample, sample_replicate
+    from .geometry import inside, map_jacobian, pixel_grid, resize_map, sample, sample_replicate
 
     h, w = size
     H2, W2 = pass_size(size, scale)
@@ -278,8 +278,8 @@ def fine_sample(p, rng: np.random.Generator, size: tuple[int, int], scale: float
     y0, x0 = int(rng.integers(0, H2 - h + 1)), int(rng.integers(0, W2 - w + 1))
     win = (slice(y0, y0 + h), slice(x0, x0 + w))
     s = start[win]
-    gy, gx = np.gradient(truth[win], axis=(0, 1))
-    px = np.sqrt(np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0])).astype(np.float32)
+    J = map_jacobian(truth[win])
+    px = np.sqrt(np.abs(J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]))
     ok = valid[win] & inside(s, *p.image.shape[:2]) & inside(truth[win], *p.image.shape[:2])
     target = (t[win] - np.float32([x0, y0])).astype(np.float32)
     return {"marker": _img(resize_image(p.marker, (H2, W2))[win]), "rect": _img(sample(p.image, s)),
