@@ -199,8 +199,9 @@ class NeuralMatcher:
         ``mask``, with a preference for the simpler: the best start is kept unless the
         homography fitted to the network's map aligns ``fit_margin`` better, and that one
         unless a dense map aligns ``dense_margin`` better. A dense map has thousands of
-        parameters to fit blur and noise with: on the Oxford scenes the fine pass's map
-        aligned 3% better than the exact homography while 1 to 3 px off it."""
+        parameters to fit blur and noise with: on Oxford's boat the fine pass's map aligns 2-5%
+        better than the exact homography while half its pixels are over 1 px off it
+        (``benchmarks/candidates.py``)."""
         scored = lambda group: min(((alignment_error(marker, image, c, mask), i, c)
                                     for i, c in enumerate(group)), key=lambda t: t[:2])
         best_err, _, best = scored(starts)
