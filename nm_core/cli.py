@@ -86,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--overwrite", action="store_true")
     t = sub.add_parser("train", help="train MarkerNet on FlyingMarkers",
                        epilog="example: nm_core train --preset cpu-small -o runs/small --steps 4000")
-    t.add_argument("--preset", default="cpu-small", help="cpu-small (default), paper, tiny")
+    t.add_argument("--preset", default="cpu-small",
+                   help="cpu-small (default); cpu-small-fine (fine-tunes a cpu-small run given by "
+                   "--init, for the second pass too); paper; tiny (tests)")
     t.add_argument("-o", "--output", required=True, help="run folder (checkpoints, log, curve)")
     t.add_argument("--steps", type=int, help="override the preset's step count")
     t.add_argument("--batch", type=int, help="override the preset's batch size")
@@ -100,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after N steps of this run")
     t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
     t.add_argument("--threads", type=int, help="torch CPU threads")
+    t.add_argument("--workers", type=int, help="data-loading processes (the synthesis is on the "
+                   "CPU: on a GPU give it most cores)")
     t.add_argument("--quiet", action="store_true")
     return p
 
@@ -195,7 +199,7 @@ def cmd_train(a) -> int:
         raise ValueError(f"unknown preset {a.preset!r}; choose from {', '.join(TRAIN_PRESETS)}")
     over = {k: v for k, v in (("steps", a.steps), ("batch", a.batch), ("images", a.images),
                               ("seed", a.seed), ("threads", a.threads), ("sfm", a.sfm),
-                              ("init", a.init))
+                              ("init", a.init), ("workers", a.workers))
             if v is not None}
     cfg = replace(TRAIN_PRESETS[a.preset], **over)
     if cfg.images != "builtin:train":

@@ -30,8 +30,9 @@ import torch
 import torch.nn.functional as F
 
 from .correspondence import Correspondence
-from .geometry import (apply_homography, fit_homography, homography_map, inside, pixel_grid,
-                       rectify, resize_map, sample, sample_replicate, scale_matrix)
+from .geometry import (apply_homography, fit_homography, homography_map, inside,
+                       is_plausible_homography, pixel_grid, rectify, resize_map, sample,
+                       sample_replicate, scale_matrix)
 from .polish import fine_detail
 
 DEFAULT_WEIGHTS = "markernet_small.pt"
@@ -165,7 +166,8 @@ class NeuralMatcher:
         H, W = image.shape[:2]
         hm, wm = marker.shape[:2]
         Hf = np.linalg.inv(scale_matrix(w / W, h / H)) @ Hw @ scale_matrix(w / wm, h / hm)
-        return Hf / Hf[2, 2]
+        # a fit to a few stray cells can fold the marker or send it past the horizon
+        return Hf / Hf[2, 2] if is_plausible_homography(Hf, hm, wm) else None
 
     @torch.no_grad()
     def refine(self, marker: np.ndarray, image: np.ndarray, H0: np.ndarray,

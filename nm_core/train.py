@@ -513,7 +513,8 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
             rate = model_steps / (time.time() - t0)
             bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{rate:.2f} step/s")
             bar.update(1)
-            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], "sed": "F" in b, "fine": "px" in b}
+            rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], "sed": "F" in b,
+                   "fine": "px" in b, "time": round(time.time() - t0, 2)}   # s into this sitting
             if step % cfg.val_every == 0 or step == cfg.steps:
                 rec.update(validate(model, val))
                 if rec["score"] > best["score"]:

@@ -114,3 +114,12 @@ def test_convert_real_oxford(shared_data, tmp_path):
 def test_help_has_examples():
     r = run_cli("nm_core", "--help")
     assert r.returncode == 0 and "examples:" in r.stdout
+
+
+def test_train_help_names_every_preset():
+    from nm_core.train import TRAIN_PRESETS
+
+    r = run_cli("nm_core", "train", "--help")
+    assert r.returncode == 0, r.stderr
+    text = " ".join(r.stdout.split())   # argparse wraps the help text
+    assert all(name in text for name in TRAIN_PRESETS), text

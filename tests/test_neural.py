@@ -170,3 +170,20 @@ def test_the_simpler_candidate_wins_unless_a_richer_one_aligns_clearly_better(ti
     assert pick() == 2.0
     errors.update({1.0: 11.0, 2.0: 9.1})             # a worse fit is skipped, the dense map judged on the start
     assert pick() == 2.0
+
+
+def test_the_global_match_never_starts_from_a_folded_marker(tiny_weights, pair, monkeypatch):
+    """A fit to a few stray cells can mirror the marker or send it past the horizon (on one
+    FlyingMarkers test pair such a start put the map 8,600 px off): the network's own start is
+    then no start, and the match fails rather than answering far off."""
+    import nm_core.neural as neural
+
+    m = neural.NeuralMatcher(tiny_weights, start=None)
+    mirrored = np.diag([-1.0, 1.0, 1.0])
+    monkeypatch.setattr(neural.cv2, "findHomography",
+                        lambda src, dst, *a, **k: (mirrored, np.ones((len(src), 1), np.uint8)))
+    assert m.global_homography(pair.marker, pair.image) is None
+    assert not m.match(pair.marker, pair.image).found
+    monkeypatch.setattr(neural.cv2, "findHomography",
+                        lambda src, dst, *a, **k: (np.eye(3), np.ones((len(src), 1), np.uint8)))
+    assert m.global_homography(pair.marker, pair.image) is not None
