@@ -510,11 +510,11 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
         step += 1
         model_steps += 1
         if main:
-            rate = model_steps / (time.time() - t0)
-            bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{rate:.2f} step/s")
+            elapsed = time.time() - t0
+            bar.set_postfix(loss=f"{loss.item():.3f}", rate=f"{model_steps / elapsed:.2f} step/s")
             bar.update(1)
             rec = {"step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0], "sed": "F" in b,
-                   "fine": "px" in b, "time": round(time.time() - t0, 2)}   # s into this sitting
+                   "fine": "px" in b, "time": round(elapsed, 2)}   # s into this sitting
             if step % cfg.val_every == 0 or step == cfg.steps:
                 rec.update(validate(model, val))
                 if rec["score"] > best["score"]:

@@ -1,4 +1,5 @@
 import json
+import re
 
 import cv2
 import numpy as np
@@ -122,4 +123,5 @@ def test_train_help_names_every_preset():
     r = run_cli("nm_core", "train", "--help")
     assert r.returncode == 0, r.stderr
     text = " ".join(r.stdout.split())   # argparse wraps the help text
-    assert all(name in text for name in TRAIN_PRESETS), text
+    missing = [n for n in TRAIN_PRESETS if not re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", text)]
+    assert not missing, text
