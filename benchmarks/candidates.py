@@ -1,6 +1,6 @@
 """MarkerNet's candidates per pair (the start, each pass, the fitted homography): alignment
-error and PCK of each, and the PCK of ``NeuralMatcher.select`` over a range of margins. This
-is how the selection margins were set.
+error and PCK of each, and the PCK of ``NeuralMatcher.select`` over a range of margins: the
+measurement behind the selection's default margins.
 
     python benchmarks/candidates.py data/bench/fm_val data/bench/oxford_boat data/bench/oxford_graf data/bench/oxford_bikes
 """

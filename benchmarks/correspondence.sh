@@ -1,14 +1,25 @@
 #!/usr/bin/env bash
-# The README's correspondence tables: FlyingMarkers test set (200 pairs, 640x480,
-# photometric "default", seed 1, built-in test pool), the three Oxford sequences, and the real
-# photo pairs without ground truth (a bent print, a book on a desk: warped-marker SSIM / PSNR,
-# the paper's measure for real photos).
-#   METHODS=sift-h,orb-h bash benchmarks/correspondence.sh
-#   METHODS=neural,neural-only,sift-h,orb-h WEIGHTS=runs/small/best.pt bash benchmarks/correspondence.sh
+# The correspondence tables (docs/benchmarks.md): the FlyingMarkers test set (200 pairs,
+# 640x480, photometric "default", seed 1, built-in test pool) and, when a folder of test
+# footage is given, the three Oxford sequences and the real photo pairs without ground truth
+# (a bent print, a book on a desk: warped-marker SSIM / PSNR, the paper's measure for real
+# photos).
+#   METHODS=sift-h,orb-h bash benchmarks/correspondence.sh [--data DIR]
+#   METHODS=neural,sift-h WEIGHTS=runs/small/best.pt bash benchmarks/correspondence.sh --data DIR
+# DIR holds oxford/{graf,boat,bikes} (the Oxford affine sequences), deform/kanagawa_{1,2}.png
+# and cover/{cv_cover.jpg,cv_desk.png}; what is missing is skipped. Default: shared/data beside the checkout.
 set -euo pipefail
 METHODS=${METHODS:-sift-h,orb-h}
 OUT=${OUT:-data/bench}
-SHARED=${SHARED:-../shared/data}
+SHARED=../shared/data
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --data) SHARED=${2:?--data needs a folder}; shift 2 ;;
+    --data=*) SHARED=${1#--data=}; shift ;;
+    -h|--help) sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) echo "correspondence.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
+  esac
+done
 mkdir -p "$OUT"
 [ -d "$OUT/fm_test" ] || nm_core synth -o "$OUT/fm_test" --n 200 --seed 1 --size 640x480 \
     --photometric default --images builtin:test --quiet

@@ -1,16 +1,21 @@
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+# An optional folder of test footage (the Oxford sequences, real photos and videos):
+# NM_TEST_DATA, else a "shared/data" folder beside the checkout. Tests that need it skip
+# without it.
+SHARED = Path(os.environ.get("NM_TEST_DATA")
+              or Path(__file__).resolve().parents[2] / "shared" / "data")
 
 
 @pytest.fixture
 def shared_data() -> Path:
     if not SHARED.is_dir():
-        pytest.skip("../shared/data is not present")
+        pytest.skip(f"no test footage folder at {SHARED} (set NM_TEST_DATA)")
     return SHARED
 
 
