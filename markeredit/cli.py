@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+
+log = logging.getLogger("markeredit")
 
 EXAMPLES = """examples:
   markeredit track clip.mp4 --marker poster.png -o track.json --csv corners.csv
@@ -20,6 +23,28 @@ def _region(text: str) -> tuple[int, int, int, int]:
     return x, y, w, h
 
 
+def _crf(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
+    if not 0 <= v <= 51:
+        raise argparse.ArgumentTypeError(f"{v} is outside H.264's 0 (lossless) to 51 range")
+    return v
+
+
+def _at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, not {v}")
+        return v
+    return parse
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     # SIFT+H polished by optical flow by default on video: as exact as the network on flat
     # markers, it follows bends, and it is several times faster (see the README's benchmarks).
@@ -32,7 +57,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _debug(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--crf", type=int, default=18, help="H.264 quality, 0 (lossless) to 51 (default 18)")
+    p.add_argument("--crf", type=_crf, default=18, help="H.264 quality, 0 (lossless) to 51 (default 18)")
     p.add_argument("--debug", help="also write a debug video (a picture for a photo): tracked "
                    "outline, confidence, occlusion matte, frame number")
 
@@ -66,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", required=True, help="track file (.json)")
     t.add_argument("--csv", help="also write corner pins as CSV")
     t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
-    t.add_argument("--stride", type=int, default=8, help="marker pixels between saved map samples (default 8)")
+    t.add_argument("--stride", type=_at_least(1), default=8, help="marker pixels between saved map samples (default 8)")
     _debug(t)
     _common(t)
 
@@ -89,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--marker", required=True, action="append",
                    help="frame N after editing, or an RGBA layer of the frame's size; repeat it "
                         "for edits on surfaces that move apart")
-    g.add_argument("--keyframe", type=int, default=0, help="the edited frame's index (default 0)")
+    g.add_argument("--keyframe", type=_at_least(0), default=0, help="the edited frame's index (default 0)")
     g.add_argument("--region", type=_region, action="append",
                    help="x,y,w,h of the surface to track (default: around the edit); one per --marker")
     g.add_argument("-o", "--output", required=True, help="output video (.mp4)")
@@ -104,13 +129,28 @@ def _matcher(a):
     return load_matcher(a.method, weights=a.weights, device=a.device)
 
 
-def _check_outputs(a, *outs):
-    from nm_core.outputs import check_output
+def _inputs(a) -> tuple:
+    return (a.video, *a.marker, *(getattr(a, "ad", None) or ()), a.weights)
 
-    for o in outs:
-        if o:
-            check_output(o, inputs=(a.video, *a.marker, *(getattr(a, "ad", None) or ())),
-                         overwrite=a.overwrite)
+
+def _check_outputs(a, photo: bool, media=(), others=()):
+    """Before any work: every output against the inputs and the others, its folder
+    writable, and its suffix one the picture or video it receives can be written in."""
+    from nm_core.cli import check_device
+    from nm_core.images import check_image_output
+    from nm_core.outputs import check_outputs
+
+    from .video import check_video_output
+
+    for o, what in media:
+        if o and photo:
+            check_image_output(o, f"{what} (the input {a.video} is a photo)")
+        elif o:
+            check_video_output(o, what)
+    check_outputs([(o, "-o" if what == "output" else what) for o, what in (*media, *others)],
+                  inputs=_inputs(a), overwrite=a.overwrite)
+    if "neural" in a.method:
+        check_device(a.device)
 
 
 def _report(a, verb: str, visible: list[int], frames: int, output: str) -> int:
@@ -121,7 +161,7 @@ def _report(a, verb: str, visible: list[int], frames: int, output: str) -> int:
         print(f"{a.video}:{who} {verb} {seen} of {frames} {'frames' if frames != 1 else 'frame'} -> {output}")
     missing = [name for name, seen in zip(a.marker, visible) if seen == 0]
     for name in missing:
-        print(f"markeredit: warning: the marker {name} was not found in {a.video}", file=sys.stderr)
+        log.warning(f"the marker {name} was not found in {a.video}")
     return 3 if missing else 0
 
 
@@ -141,7 +181,8 @@ def cmd_track(a) -> int:
 
         info = probe(a.video)
         fps, w, h = info.fps, info.width, info.height
-    _check_outputs(a, a.output, a.csv, a.maps, a.debug)
+    _check_outputs(a, photo, media=((a.debug, "--debug"),),
+                   others=((a.output, "-o"), (a.csv, "--csv"), (a.maps, "--maps")))
     matcher = _matcher(a)
     meta = {"video": a.video, "method": matcher.name, "fps": fps, "size": [w, h],
             "convention": "pixel centres at integer coordinates, x right, y down; "
@@ -172,7 +213,7 @@ def cmd_insert_ad(a) -> int:
         from nm_core.outputs import atomic_output
 
         photo = load_image(a.video)
-        _check_outputs(a, a.output, a.debug)
+        _check_outputs(a, True, media=((a.output, "output"), (a.debug, "--debug")))
         out, states, view = insert_ad_image(photo, markers, ads, _matcher(a), debug=bool(a.debug), **opts)
         ins = (a.video, *a.marker, *a.ad)
         with atomic_output(a.output, inputs=ins, overwrite=a.overwrite) as t:
@@ -184,7 +225,7 @@ def cmd_insert_ad(a) -> int:
     from .video import probe
 
     probe(a.video)
-    _check_outputs(a, a.output, a.debug)
+    _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
     r = insert_ad(a.video, markers, ads, a.output, _matcher(a), motion_blur=a.motion_blur == "on",
                   crf=a.crf, overwrite=a.overwrite,
                   progress=not a.quiet, inputs=(*a.marker, *a.ad), debug=a.debug, **opts)
@@ -192,7 +233,7 @@ def cmd_insert_ad(a) -> int:
 
 
 def cmd_propagate(a) -> int:
-    from nm_core.images import load_layer
+    from nm_core.images import is_image, load_layer
 
     from .pipeline import propagate
     from .video import probe
@@ -200,9 +241,18 @@ def cmd_propagate(a) -> int:
     if a.region and len(a.region) != len(a.marker):
         raise ValueError(f"give one --region per --marker, or none ({len(a.marker)} edits, "
                          f"{len(a.region)} regions)")
+    if is_image(a.video):
+        raise ValueError(f"{a.video}: propagate carries an edit through a video; this is a "
+                         "picture (edit it directly)")
     edits = [load_layer(m) for m in a.marker]
-    probe(a.video)
-    _check_outputs(a, a.output, a.debug)
+    info = probe(a.video)
+    for name, (rgb, _) in zip(a.marker, edits):
+        if rgb.shape[:2] != (info.height, info.width):
+            raise ValueError(f"{name}: the edit is {rgb.shape[1]}x{rgb.shape[0]} but the frames of "
+                             f"{a.video} are {info.width}x{info.height}")
+    if not a.keyframe < info.frames:
+        raise ValueError(f"{a.video}: keyframe {a.keyframe} is outside its {info.frames} frames")
+    _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
     r = propagate(a.video, edits, a.output, _matcher(a), keyframe=a.keyframe, regions=a.region,
                   planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on",
                   motion_blur=a.motion_blur == "on", grain=a.grain == "on", crf=a.crf, overwrite=a.overwrite, progress=not a.quiet, inputs=tuple(a.marker),

@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from nm_core.outputs import held_signals
+from nm_core.outputs import FULL, held_signals
 
 
 class VideoError(ValueError):
@@ -38,15 +38,16 @@ class VideoInfo:
         return Fraction(self.fps).limit_denominator(1001)
 
 
-def _streams(path: str) -> tuple[bool, bool]:
-    """Whether the file has ``(a video stream, an audio stream)``, from ffmpeg's report."""
+def _streams(path: str) -> tuple[bool, bool, bool]:
+    """Whether the file has ``(a video stream, an audio stream, a readable container)``,
+    from ffmpeg's report."""
     import imageio_ffmpeg
 
     with held_signals():
         r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", path],
                            capture_output=True, text=True, errors="replace")
     has = lambda kind: re.search(rf"Stream #\S+.*: {kind}:", r.stderr) is not None
-    return has("Video"), has("Audio")
+    return has("Video"), has("Audio"), re.search(r"^Input #0", r.stderr, re.M) is not None
 
 
 def probe(path: str | os.PathLike) -> VideoInfo:
@@ -54,11 +55,15 @@ def probe(path: str | os.PathLike) -> VideoInfo:
     import imageio_ffmpeg
 
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise VideoError(f"{p}: no such file")
+    if p.is_dir():
+        raise VideoError(f"{p}: is a folder, not a video")
     if p.stat().st_size == 0:
         raise VideoError(f"{p}: file is empty")
-    video, audio = _streams(str(p))
+    video, audio, container = _streams(str(p))
+    if not video and container and not audio:
+        raise VideoError(f"{p}: video has no frames (the file holds no stream)")
     if not video:
         raise VideoError(f"{p}: not a readable video (no video stream)")
     gen = imageio_ffmpeg.read_frames(str(p))
@@ -103,38 +108,116 @@ def read_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
         gen.close()
 
 
+VIDEO_SUFFIXES = frozenset({".mp4", ".mov", ".mkv", ".m4v"})   # containers that take H.264 and AAC
+
+
+def check_video_output(path: str | os.PathLike, what: str = "output") -> None:
+    """Refuse a video output whose suffix picks no container H.264 goes in, before any work."""
+    p = Path(path)
+    if p.suffix.lower() not in VIDEO_SUFFIXES:
+        got = f"suffix {p.suffix!r}" if p.suffix else "no suffix"
+        raise VideoError(f"{p}: a video {what} needs one of {', '.join(sorted(VIDEO_SUFFIXES))} "
+                         f"({got})")
+
+
+def check_crf(crf: int) -> None:
+    if not 0 <= crf <= 51:
+        raise ValueError(f"--crf {crf} is outside H.264's 0 (lossless) to 51 range")
+
+
 class VideoWriter:
     """Encode frames one at a time into ``path`` (H.264 by default), copying the audio track
-    of ``audio_from`` unchanged. Use ``atomic_video`` for the safe-output behaviour."""
+    of ``audio_from`` unchanged. Use ``atomic_video`` for the safe-output behaviour.
+
+    ffmpeg's messages are kept (not shown) and the last of them is reported, with ``name``
+    (the output as the user knows it), if the encoder fails."""
 
     def __init__(self, path: str | os.PathLike, width: int, height: int, rate: Fraction,
-                 audio_from: str | None = None, crf: int = 18, codec: str = "libx264"):
+                 audio_from: str | None = None, crf: int = 18, codec: str = "libx264",
+                 name: str | os.PathLike | None = None):
+        import tempfile
+
         import imageio_ffmpeg
 
+        check_crf(crf)
+        self.name = str(name or path)
         # 4:2:0 needs even sides; odd sizes keep their exact size with 4:4:4 instead.
         pix = "yuv420p" if width % 2 == 0 and height % 2 == 0 else "yuv444p"
-        self._gen = imageio_ffmpeg.write_frames(
-            str(path), (width, height), fps=rate, codec=codec, pix_fmt_out=pix, quality=None,
-            macro_block_size=1, ffmpeg_log_level="error", output_params=["-crf", str(crf)],
-            audio_path=audio_from, audio_codec="copy" if audio_from else None)
+        cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-f", "rawvideo", "-vcodec", "rawvideo",
+               "-s", f"{width}x{height}", "-pix_fmt", "rgb24", "-r", str(rate), "-i", "-"]
+        cmd += ["-i", str(audio_from), "-map", "0:v:0", "-map", "1:a:0", "-acodec", "copy"] \
+            if audio_from else ["-an"]
+        cmd += ["-vcodec", codec, "-pix_fmt", pix, "-crf", str(crf), "-v", "error", str(path)]
+        self._log = tempfile.TemporaryFile()
         try:
             with held_signals():   # an interrupt lands after the encoder is ours to stop
-                self._gen.send(None)
+                # its own process group: Ctrl-C in the terminal is ours to handle, not ffmpeg's
+                self._p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                           stderr=self._log, start_new_session=True)
         except BaseException:
-            self._gen.close()
+            self._log.close()
             raise
         self.size = (height, width)
         self.frames = 0
+        self._closed = False
+
+    def last_message(self) -> str:
+        """ffmpeg's last line of output, or '' when it said nothing."""
+        self._log.seek(0)
+        lines = [l.strip() for l in self._log.read().decode("utf-8", "replace").splitlines() if l.strip()]
+        return lines[-1] if lines else ""
+
+    def _failed(self) -> VideoError:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._p.wait(timeout=10)
+        said, rc = self.last_message(), self._p.returncode
+        if not said and rc is not None and rc < 0:
+            import signal
+
+            said = f"ffmpeg stopped by {signal.Signals(-rc).name}"
+        elif not said:
+            said = f"ffmpeg exit status {rc}"
+        return VideoError(f"{self.name}: writing the video failed, the encoder stopped ({said})")
 
     def write(self, frame: np.ndarray) -> None:
         """Append one uint8 RGB frame ``(H, W, 3)``."""
         if frame.shape[:2] != self.size:
             raise ValueError(f"frame of size {frame.shape[:2]} does not match the video {self.size}")
-        self._gen.send(np.ascontiguousarray(frame, dtype=np.uint8))
+        try:
+            self._p.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).data)
+        except OSError as e:
+            if e.errno in FULL:
+                raise
+            raise self._failed() from None
         self.frames += 1
 
-    def close(self) -> None:
-        self._gen.close()
+    def close(self, abort: bool = False) -> None:
+        """Finish the file (wait for the encoder), or with ``abort`` stop the encoder at once.
+        Raises VideoError naming the output if the encoder failed."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if abort:
+                self._p.kill()
+                with contextlib.suppress(OSError):
+                    self._p.stdin.close()
+                self._p.wait()
+                return
+            try:
+                self._p.stdin.close()
+            except OSError:
+                pass
+            try:
+                self._p.wait()
+            except BaseException:
+                self._p.kill()
+                self._p.wait()
+                raise
+            if self._p.returncode != 0:
+                raise self._failed()
+        finally:
+            self._log.close()
 
 
 def verify_written(tmp: str | os.PathLike, frames: int, path: str | os.PathLike) -> None:
@@ -159,12 +242,15 @@ def atomic_video(path: str | os.PathLike, like: VideoInfo, *, inputs: tuple = ()
     beside ``path`` that replaces it only when every frame was written."""
     from nm_core.outputs import atomic_output
 
+    check_video_output(path)
     with atomic_output(path, inputs=inputs, overwrite=overwrite) as tmp:
         w = VideoWriter(tmp, like.width, like.height, like.rate,
-                        audio_from=like.path if like.audio else None, crf=crf)
+                        audio_from=like.path if like.audio else None, crf=crf, name=path)
         try:
             yield w
-        finally:
-            w.close()
+        except BaseException:
+            w.close(abort=True)
+            raise
+        w.close()
         # ffmpeg does not always report a failed write (a full disk): check what landed.
         verify_written(tmp, w.frames, path)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -27,6 +28,16 @@ def _size(text: str) -> tuple[int, int]:
     if w < 16 or h < 16:
         raise argparse.ArgumentTypeError(f"size {text} is too small (16x16 at least)")
     return h, w
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, not {v}")
+    return v
 
 
 def _methods(text: str) -> list[str]:
@@ -59,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="write a FlyingMarkers pair folder",
                        epilog="example: nm_core synth -o fm_test --n 200 --seed 1")
     s.add_argument("-o", "--output", required=True, help="folder to create")
-    s.add_argument("--n", type=int, default=100, help="number of pairs")
+    s.add_argument("--n", type=positive_int, default=100, help="number of pairs")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--size", type=_size, default=(480, 640), help="image size WxH (default 640x480)")
     s.add_argument("--marker-size", type=_size, default=None, help="marker size WxH (default: --size)")
@@ -90,19 +101,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cpu-small (default); cpu-small-fine (fine-tunes a cpu-small run given by "
                    "--init, for the second pass too); paper; tiny (tests)")
     t.add_argument("-o", "--output", required=True, help="run folder (checkpoints, log, curve)")
-    t.add_argument("--steps", type=int, help="override the preset's step count")
-    t.add_argument("--batch", type=int, help="override the preset's batch size")
+    t.add_argument("--steps", type=positive_int, help="override the preset's step count")
+    t.add_argument("--batch", type=positive_int, help="override the preset's batch size")
     t.add_argument("--images", help="train on this image folder instead of builtin:train")
     t.add_argument("--sfm", help="posed pairs for L_SED: a COLMAP project (sparse/0 + images/) "
                    "or a MegaDepth root (scene_info/); default: synthetic posed scenes")
+    t.add_argument("--trust-sfm", action="store_true",
+                   help="allow a MegaDepth scene_info file that only unpickling can read (it can "
+                   "run code: only for files you trust)")
     t.add_argument("--seed", type=int, help="override the preset's seed")
     t.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     t.add_argument("--init", help="fine-tune: start from these weights (a checkpoint of the same "
                    "preset, e.g. RUN_DIR/best.pt) with a fresh schedule")
-    t.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after N steps of this run")
+    t.add_argument("--stop-after", type=positive_int, help="stop (with a checkpoint) after N steps of this run")
     t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
-    t.add_argument("--threads", type=int, help="torch CPU threads")
-    t.add_argument("--workers", type=int, help="data-loading processes (the synthesis is on the "
+    t.add_argument("--threads", type=positive_int, help="torch CPU threads")
+    t.add_argument("--workers", type=_count, help="data-loading processes (the synthesis is on the "
                    "CPU: on a GPU give it most cores)")
     t.add_argument("--quiet", action="store_true")
     return p
@@ -110,14 +124,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_match(a) -> int:
     from . import load_matcher
-    from .images import load_image, save_image
-    from .outputs import atomic_output, check_output
+    from .images import check_image_output, load_image, save_image
+    from .outputs import atomic_output, check_outputs
     from .viz import visualize
 
     marker, image = load_image(a.marker), load_image(a.image)
-    check_output(a.output, inputs=(a.marker, a.image), overwrite=a.overwrite)
+    ins = (a.marker, a.image, a.weights)
+    check_outputs(((a.output, "-o"), (a.viz, "--viz")), inputs=ins, overwrite=a.overwrite)
     if a.viz:
-        check_output(a.viz, inputs=(a.marker, a.image), overwrite=a.overwrite)
+        check_image_output(a.viz, "--viz")
+    if a.method is None or "neural" in a.method:
+        check_device(a.device)
     matcher = load_matcher(a.method, weights=a.weights, device=a.device)
     t0 = time.perf_counter()
     c = matcher.match(marker, image)
@@ -169,7 +186,9 @@ def cmd_eval(a) -> int:
 
     pair_dirs(a.folder)  # fail on a bad folder before loading any model
     if a.json:
-        check_output(a.json, overwrite=a.overwrite)
+        check_output(a.json, inputs=(a.folder, a.weights), overwrite=a.overwrite)
+    if any("neural" in m for m in a.method):
+        check_device(a.device)
     matchers = [load_matcher(n, weights=a.weights, device=a.device) for n in a.method]
     summaries, scores = evaluate(a.folder, matchers, quiet=a.quiet)
     print(f"{a.folder}: {summaries[0].pairs} pairs")
@@ -202,12 +221,15 @@ def cmd_train(a) -> int:
                               ("init", a.init), ("workers", a.workers))
             if v is not None}
     cfg = replace(TRAIN_PRESETS[a.preset], **over)
+    check_device(a.device)
+    if a.resume and a.init:
+        raise ValueError("give --resume (continue RUN_DIR) or --init (start from weights), not both")
     if cfg.images != "builtin:train":
         from .synth import ImagePool
 
         ImagePool(cfg.images)  # a bad folder fails now, not inside a worker
     best = train(cfg, a.output, resume=a.resume, quiet=a.quiet, device=a.device,
-                 stop_after=a.stop_after)
+                 stop_after=a.stop_after, trust_sfm=a.trust_sfm)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"best validation at step {best.get('step')}: "
               + ", ".join(f"{k} {v:.3f}" for k, v in best.items() if k.startswith("pck")))
@@ -219,34 +241,141 @@ COMMANDS = {"match": cmd_match, "synth": cmd_synth, "eval": cmd_eval,
 
 
 class Terminated(BaseException):
-    """SIGTERM, raised like Ctrl-C so that temporary outputs are cleaned up on the way out."""
+    """SIGTERM or SIGHUP, raised like Ctrl-C so that temporary outputs are cleaned up on the
+    way out."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
 
 
-def _on_sigterm(signum, frame):
-    raise Terminated()
+def _on_signal(signum, frame):
+    raise Terminated(signum)
+
+
+# Errors a user's input or environment causes: reported as one line. Anything else is a
+# bug, reported as one line that says so (the traceback under --verbose).
+EXPECTED = (ValueError, OSError, RuntimeError, FloatingPointError, LookupError)
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {v}")
+    return v
+
+
+def check_device(device: str) -> None:
+    """Refuse a torch device this machine does not have, before any model is loaded."""
+    if device == "cpu":
+        return
+    import torch
+
+    try:
+        d = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {device}: not a torch device (cpu, cuda, cuda:1, mps ...)") from None
+    if d.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: no CUDA device is available to this torch "
+                             f"({torch.__version__}); use --device cpu")
+        if d.index is not None and d.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {device}: there are {torch.cuda.device_count()} CUDA devices")
+    elif d.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"--device {device}: MPS is not available on this machine; use --device cpu")
+
+
+def _usage_error(parser: argparse.ArgumentParser):
+    def error(message: str):
+        parser.exit(2, f"{parser.prog}: error: {message} (see {parser.prog} --help)\n")
+    return error
+
+
+def add_global_flags(parser: argparse.ArgumentParser, prog: str, version: str) -> None:
+    """--version, --verbose on the program and on each of its commands, and usage errors
+    in one line."""
+    parser.add_argument("--version", action="version", version=f"{prog} {version}")
+    parser.add_argument("--verbose", action="store_true",
+                        help="show the full traceback of an error (or set MARKEREDIT_DEBUG=1)")
+    parser.error = _usage_error(parser)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                sub.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS,
+                                 help="show the full traceback of an error")
+                sub.error = _usage_error(sub)
+
+
+class _Format(logging.Formatter):
+    """``prog: warning: text`` / ``prog: error: text``; info as it is."""
+
+    def __init__(self, prog: str):
+        super().__init__()
+        self.prog = prog
+
+    def format(self, record):
+        text = record.getMessage()
+        if record.levelno >= logging.WARNING:
+            text = f"{self.prog}: {record.levelname.lower()}: {text}"
+        if record.exc_info:
+            text = self.formatException(record.exc_info) + "\n" + text
+        return text
+
+
+def setup_logging(prog: str, verbose: bool) -> logging.Logger:
+    """Diagnostics of the nm_core and markeredit libraries and CLIs on stderr, as ``prog``'s."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Format(prog))
+    for name in ("nm_core", "markeredit"):
+        lg = logging.getLogger(name)
+        lg.handlers[:] = [handler]
+        lg.setLevel(logging.DEBUG if verbose else logging.INFO)
+        lg.propagate = False
+    return logging.getLogger(prog)
+
+
+def _message(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.filename and e.strerror:
+        return f"{e.filename}: {e.strerror}"
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
 
 
 def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: list[str] | None) -> int:
-    """Run the chosen command; expected failures become one line on stderr and an exit code
-    (1 for errors, 130 for Ctrl-C, 143 for SIGTERM), never a traceback."""
+    """Run the chosen command; failures become one line on stderr and an exit code (1 for
+    errors, 130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP), never a traceback unless
+    ``--verbose`` or ``MARKEREDIT_DEBUG=1`` asks for it. The command's outputs land together
+    when it succeeds, and none of them when it fails."""
     import signal
 
+    from . import __version__
+    from .outputs import output_group
+
+    add_global_flags(parser, prog, __version__)
     args = parser.parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    verbose = bool(getattr(args, "verbose", False)) or os.environ.get("MARKEREDIT_DEBUG", "") not in ("", "0")
+    log = setup_logging(prog, verbose)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _on_signal)
     try:
-        return commands[args.command](args)
+        with output_group():
+            return commands[args.command](args)
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        log.error("interrupted", exc_info=verbose)
         return 130
-    except Terminated:
-        print(f"{prog}: terminated", file=sys.stderr)
-        return 143
-    except (ValueError, OSError, RuntimeError) as e:
-        if isinstance(e, OSError) and e.filename and e.strerror:
-            message = f"{e.filename}: {e.strerror}"
-        else:
-            message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"{prog}: error: {message}", file=sys.stderr)
+    except Terminated as e:
+        log.error("terminated" if e.signum == signal.SIGTERM else "hung up (SIGHUP)", exc_info=verbose)
+        return 128 + e.signum
+    except EXPECTED as e:
+        log.error(_message(e), exc_info=verbose)
+        return 1
+    except Exception as e:
+        hint = "" if verbose else " (run with --verbose for the traceback)"
+        log.error(f"internal error, {type(e).__name__}: {_message(e)}{hint}", exc_info=verbose)
         return 1
 
 

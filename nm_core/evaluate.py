@@ -114,13 +114,35 @@ def summarize(method: str, scores: list[PairScore]) -> MethodSummary:
         _mean([s.seconds for s in scores]))
 
 
+def _read(d) -> "PairRecord":
+    """read_pair, with numpy's errors for a damaged ``map.npy`` naming the file."""
+    import pickle
+    from pathlib import Path
+
+    from .images import ImageError
+
+    try:
+        return read_pair(d)
+    except ImageError:
+        raise
+    except OSError as e:
+        if e.filename:
+            raise
+        raise ImageError(f"{Path(d) / 'map.npy'}: not a readable map ({e})") from None
+    except (ValueError, EOFError, pickle.UnpicklingError) as e:
+        what = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if "pickled data" in what:
+            what = "holds pickled objects, not a float array"
+        raise ImageError(f"{Path(d) / 'map.npy'}: not a readable map ({what})") from None
+
+
 def evaluate(folder: str | os.PathLike, matchers: list[Matcher], quiet: bool = False
              ) -> tuple[list[MethodSummary], dict[str, list[PairScore]]]:
     """Score every matcher on every pair of ``folder``; pairs are read once."""
     dirs = pair_dirs(folder)
     scores: dict[str, list[PairScore]] = {m.name: [] for m in matchers}
     for d in tqdm(dirs, desc="eval", unit="pair", disable=quiet):
-        rec = read_pair(d)
+        rec = _read(d)
         for m in matchers:
             scores[m.name].append(score_pair(m, rec))
     return [summarize(m.name, scores[m.name]) for m in matchers], scores

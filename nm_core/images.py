@@ -21,6 +21,25 @@ class ImageError(ValueError):
     """An image file that cannot be read or written; the message names the file."""
 
 
+WRITABLE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"})
+
+
+def check_image_output(path: str | os.PathLike, what: str = "output") -> None:
+    """Refuse an image output whose suffix names no format an RGB picture is written in,
+    before any work."""
+    p = Path(path)
+    if p.suffix.lower() not in WRITABLE_SUFFIXES:
+        got = f"suffix {p.suffix!r}" if p.suffix else "no suffix"
+        raise ImageError(f"{p}: a picture {what} needs one of {', '.join(sorted(WRITABLE_SUFFIXES))} ({got})")
+
+
+def _check_readable(p: Path) -> None:
+    if p.is_dir():
+        raise ImageError(f"{p}: is a folder, not an image")
+    if not p.is_file():
+        raise ImageError(f"{p}: no such file")
+
+
 def to_rgb8(img: np.ndarray) -> np.ndarray:
     """Convert grayscale, RGBA, 16-bit or float images ``(H, W[, C])`` to uint8 RGB ``(H, W, 3)``.
 
@@ -54,8 +73,7 @@ def to_rgb8(img: np.ndarray) -> np.ndarray:
 def load_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file into uint8 RGB ``(H, W, 3)``; raises ImageError naming the file."""
     p = Path(path)
-    if not p.is_file():
-        raise ImageError(f"{p}: no such file")
+    _check_readable(p)
     data = np.fromfile(p, dtype=np.uint8)
     if data.size == 0:
         raise ImageError(f"{p}: file is empty")
@@ -73,8 +91,7 @@ def load_layer(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """Read an image as ``(rgb uint8 (H, W, 3), alpha float32 (H, W) in [0, 1] or None)``;
     alpha is returned only for images that carry one."""
     p = Path(path)
-    if not p.is_file():
-        raise ImageError(f"{p}: no such file")
+    _check_readable(p)
     img = cv2.imdecode(np.fromfile(p, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if p.stat().st_size else None
     if img is None:
         raise ImageError(f"{p}: not a readable image")

@@ -30,7 +30,43 @@ def check_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: bool
         raise OutputError(f"{p}: output is a folder")
     if not p.parent.resolve().is_dir():
         raise OutputError(f"{p}: folder {p.parent} does not exist")
+    check_writable(p.parent, p.name)
     return p
+
+
+def check_writable(folder: str | os.PathLike, name: str | None = None) -> None:
+    """Refuse a folder that files cannot be created in, naming the folder.
+
+    Tried by creating (and removing) a file there: permission bits alone do not tell, since
+    root passes them everywhere and a read-only mount or a pseudo file system fails anyway.
+    """
+    d = Path(folder)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=d)
+    except OSError as e:
+        raise OutputError(f"{d}: folder is not writable ({e.strerror or e})"
+                          + (f", for the output {name}" if name else "")) from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_outputs(outputs, *, inputs: tuple = (), overwrite: bool = False) -> list[Path]:
+    """``check_output`` for every output of one command (paths, or ``(path, option name)``;
+    None skipped), and refuse two outputs that are the same file: all before any work."""
+    seen: dict[Path, str] = {}
+    checked = []
+    for o in outputs:
+        o, label = o if isinstance(o, tuple) else (o, None)
+        if o is None:
+            continue
+        p = check_output(o, inputs=inputs, overwrite=overwrite)
+        key = p.resolve()
+        if key in seen:
+            both = f" ({seen[key]} and {label})" if label and seen[key] else ""
+            raise OutputError(f"{p}: given as two outputs{both}; name each its own file")
+        seen[key] = label or ""
+        checked.append(p)
+    return checked
 
 
 def current_umask() -> int:
@@ -39,13 +75,13 @@ def current_umask() -> int:
     return mask
 
 
-HELD = frozenset({signal.SIGINT, signal.SIGTERM})
+HELD = frozenset({signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
 FULL = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})   # the disk (or a quota) is full
 
 
 @contextlib.contextmanager
 def held_signals() -> Iterator[None]:
-    """Hold Ctrl-C and SIGTERM over a block; one that arrives meanwhile lands at its end.
+    """Hold Ctrl-C, SIGTERM and SIGHUP over a block; one that arrives meanwhile lands at its end.
 
     For spawning helper processes: Python drops an exception raised while it forks (the
     interrupt would be lost), and one raised between spawning a helper and registering its
@@ -58,15 +94,72 @@ def held_signals() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+class OutputGroup:
+    """The outputs of one command, landing together: each is written under its temporary
+    name, and ``commit`` renames them all at the end; ``discard`` removes them all."""
+
+    def __init__(self):
+        self.staged: list[tuple[Path, Path]] = []     # (temporary, final)
+
+    def commit(self) -> None:
+        landed = []
+        try:
+            for tmp, final in self.staged:
+                os.replace(tmp, final)
+                landed.append(final)
+        except BaseException as e:
+            for final in landed:        # none or all: take back what already landed
+                with contextlib.suppress(OSError):
+                    os.unlink(final)
+            self.discard()
+            if isinstance(e, OSError):
+                raise OSError(e.errno, f"writing failed ({e.strerror})", str(final)) from None
+            raise
+        self.staged = []
+
+    def discard(self) -> None:
+        for tmp, _ in self.staged:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        self.staged = []
+
+
+_GROUP: list[OutputGroup] = []
+
+
+@contextlib.contextmanager
+def output_group() -> Iterator[OutputGroup]:
+    """Make every ``atomic_output`` inside the block land together when it ends, or none
+    of them if it fails. Nested groups join the outermost one."""
+    if _GROUP:
+        yield _GROUP[-1]
+        return
+    g = OutputGroup()
+    _GROUP.append(g)
+    try:
+        yield g
+        _GROUP.remove(g)
+        g.commit()
+    except BaseException:
+        if g in _GROUP:
+            _GROUP.remove(g)
+        g.discard()
+        raise
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds.
+    """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds
+    (inside an ``output_group``, when the whole group does).
 
     The temporary name keeps the suffix so that writers that pick a format by suffix work.
     """
     p = check_output(path, inputs=inputs, overwrite=overwrite)
-    # Ctrl-C or SIGTERM between creating the file and entering the cleanup would leave it
-    # behind: hold them until the cleanup is armed, then let a pending one land inside it.
+    group = _GROUP[-1] if _GROUP else None
+    if group is not None and any(final.resolve() == p.resolve() for _, final in group.staged):
+        raise OutputError(f"{p}: given as two outputs; name each its own file")
+    # A signal between creating the file and entering the cleanup would leave it behind:
+    # hold them until the cleanup is armed, then let a pending one land inside it.
     old = signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".part{p.suffix}", dir=p.parent)
@@ -74,11 +167,14 @@ def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: boo
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
         raise
     try:
+        if group is not None:
+            group.staged.append((Path(tmp), p))
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
         os.close(fd)
         os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would outlive the rename
         yield Path(tmp)
-        os.replace(tmp, p)
+        if group is None:
+            os.replace(tmp, p)
     except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

@@ -8,7 +8,9 @@ distortion is ignored: F is built from the pinhole part, which is what SED assum
 from __future__ import annotations
 
 import os
+import pickle
 import struct
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,11 +124,65 @@ def covisible_pairs(views: list[View], min_shared: int = 100) -> list[tuple[int,
     return out
 
 
-def read_megadepth(root: str | os.PathLike, min_overlap: float = 0.1) -> tuple[list[View], list[tuple[int, int]]]:
+# What numpy's own pickles of object arrays call: arrays, dtypes and scalars, nothing else.
+_NUMPY_GLOBALS = {(m, n) for m in ("numpy.core.multiarray", "numpy._core.multiarray")
+                  for n in ("_reconstruct", "scalar")} | {("numpy", "ndarray"), ("numpy", "dtype")}
+
+
+class UntrustedPickle(ValueError):
+    """A scene file whose object arrays call more than numpy's array builders."""
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if (module, name) in _NUMPY_GLOBALS:
+            return super().find_class(module, name)
+        raise UntrustedPickle(f"{module}.{name}")
+
+
+def load_npz_safely(path: str | os.PathLike, trust: bool = False) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz``. Object arrays (stored as pickles) are rebuilt by an
+    unpickler that admits only numpy's array, dtype and scalar builders, so a crafted file
+    cannot run code; one that needs more is refused unless ``trust``, when plain unpickling
+    reads it."""
+    p = Path(path)
+    if trust:
+        with np.load(p, allow_pickle=True) as z:
+            return {k: z[k] for k in z.files}
+    out = {}
+    try:
+        with zipfile.ZipFile(p) as zf:
+            for member in zf.namelist():
+                if not member.endswith(".npy"):
+                    continue
+                with zf.open(member) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, fortran, dtype = read_header(f)
+                    if dtype.hasobject:
+                        a = _NumpyOnlyUnpickler(f).load()
+                    else:
+                        f.seek(0)
+                        a = np.lib.format.read_array(f, allow_pickle=False)
+                out[member[:-4]] = a
+    except UntrustedPickle as e:
+        raise UntrustedPickle(f"{p}: its object arrays call {e} when read, which could run code; "
+                              "pass --trust-sfm to read it anyway if you trust the file") from None
+    except (zipfile.BadZipFile, ValueError, EOFError, pickle.UnpicklingError, OSError) as e:
+        raise ImageError(f"{p}: not a readable .npz scene file ({type(e).__name__}: {e})") from None
+    return out
+
+
+def read_megadepth(root: str | os.PathLike, min_overlap: float = 0.1,
+                   trust: bool = False) -> tuple[list[View], list[tuple[int, int]]]:
     """Read MegaDepth in the layout of its common preprocessing (D2-Net / LoFTR): ``root``
     holds the images and ``scene_info/*.npz`` with ``image_paths``, ``intrinsics``
     ``(N, 3, 3)``, ``poses`` ``(N, 4, 4)`` world->camera and ``pair_infos``
-    (``((i, j), overlap, ...)``). Returns all scenes' views and their pairs."""
+    (``((i, j), overlap, ...)``). Returns all scenes' views and their pairs.
+
+    The object arrays are read without general unpickling (see ``load_npz_safely``);
+    ``trust`` allows a file that needs it."""
     r = Path(root)
     infos = sorted((r / "scene_info").glob("*.npz"))
     if not infos:
@@ -134,7 +190,10 @@ def read_megadepth(root: str | os.PathLike, min_overlap: float = 0.1) -> tuple[l
     views: list[View] = []
     pairs: list[tuple[int, int]] = []
     for f in infos:
-        z = np.load(f, allow_pickle=True)
+        z = load_npz_safely(f, trust=trust)
+        missing = {"image_paths", "intrinsics", "poses", "pair_infos"} - set(z)
+        if missing:
+            raise ImageError(f"{f}: not a MegaDepth scene file (no {', '.join(sorted(missing))})")
         base = len(views)
         for p, K, T in zip(z["image_paths"], z["intrinsics"], z["poses"]):
             K = np.array(K, np.float64) if p is not None else np.eye(3)

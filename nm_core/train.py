@@ -59,6 +59,7 @@ class TrainConfig:
     images: str = "builtin:train"
     seed: int = 0
     init: str | None = None          # start from these weights (fine-tuning) with a fresh schedule
+    trust_sfm: bool = False          # read MegaDepth scene files that need unpickling (they can run code)
     val_every: int = 250
     val_pairs: int = 48
     ckpt_every: int = 100
@@ -135,7 +136,7 @@ class PosedSource:
 
             root = Path(cfg.sfm)
             if (root / "scene_info").is_dir():
-                self.views, self.pairs = read_megadepth(root)
+                self.views, self.pairs = read_megadepth(root, trust=cfg.trust_sfm)
             else:
                 model = next((m for m in (root / "sparse" / "0", root / "sparse", root)
                               if (m / "images.txt").exists() or (m / "images.bin").exists()), root)
@@ -408,32 +409,76 @@ def plot_curve(log: list[dict], path: Path) -> None:
         if rows:
             ax[0].plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=0.6, label=label)
     ax[0].set(xlabel="step", ylabel="training loss", yscale="log", title="training loss")
-    ax[0].legend(fontsize=8)
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend(fontsize=8)
     val = [r for r in log if "pck3" in r]
     for k in ("pck1", "pck3", "pck3_start", "pck8_global", "pck1_fine", "pck3_fine"):
         pts = [(r["step"], r[k]) for r in val if k in r]
         if pts:
             ax[1].plot(*zip(*pts), marker="o", ms=3, label=k)
     ax[1].set(xlabel="step", ylabel="validation PCK", ylim=(0, 1), title="validation")
-    ax[1].legend(fontsize=8)
+    if ax[1].get_legend_handles_labels()[0]:   # none before the first validation
+        ax[1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
 # ---------------------------------------------------------------------------- training
+def write_log(path: Path, log: list[dict]) -> None:
+    """Write the run's log atomically: a crash midway leaves the previous one."""
+    tmp = path.with_name(f".{path.name}.part")
+    with open(tmp, "w") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in log))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_log(path: Path) -> list[dict]:
+    """The records of a run's log; a damaged one raises ValueError naming the file and line."""
+    out = []
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+            if not isinstance(r, dict) or not isinstance(r.get("step"), int):
+                raise ValueError("no step")
+        except ValueError:
+            raise ValueError(f"{path}: line {n} is not a log record (the log is damaged; remove "
+                             "that line and those after it to resume)") from None
+        out.append(r)
+    return out
+
+
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False, quiet: bool = False,
-          device: str = "cpu", stop_after: int | None = None) -> dict:
+          device: str = "cpu", stop_after: int | None = None, trust_sfm: bool = False) -> dict:
     """Train, validate and checkpoint into ``run_dir``; returns the best validation record.
 
     stop_after: end this invocation after so many steps, with a checkpoint, so that a long
-    run can be spread over several sittings with ``resume``.
+    run can be spread over several sittings with ``resume``. trust_sfm: allow MegaDepth
+    scene files that only unpickling reads (see ``sfm.read_megadepth``).
     """
+    if cfg.steps < 1:
+        raise ValueError(f"steps must be at least 1, not {cfg.steps}")
+    if cfg.batch < 1:
+        raise ValueError(f"batch must be at least 1, not {cfg.batch}")
+    if stop_after is not None and stop_after < 1:
+        raise ValueError(f"stop_after must be at least 1, not {stop_after}")
+    run = Path(run_dir)
+    if resume and not (run / "last.pt").is_file():
+        raise FileNotFoundError(2, "no checkpoint to resume (last.pt is missing; run without "
+                                   "--resume to start a new run)", str(run / "last.pt"))
+    if resume and not (run / "log.jsonl").is_file():
+        raise FileNotFoundError(2, "the run's log is missing; it cannot be resumed", str(run / "log.jsonl"))
+    if trust_sfm and cfg.sfm:
+        cfg = replace(cfg, trust_sfm=True)
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:
-        return _train(cfg, Path(run_dir), resume, quiet, device, stop_after)
+        return _train(cfg, run, resume, quiet, device, stop_after)
     finally:
         torch.set_num_threads(threads)
 
@@ -466,8 +511,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
         model.load_state_dict(m.state_dict())
         opt.load_state_dict(ck["optimizer"])
         step, best = ck["step"], json.loads(ck["best"])
-        log = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines() if l.strip()]
-        log = [r for r in log if r["step"] <= step]
+        log = [r for r in read_log(run / "log.jsonl") if r["step"] <= step]
     elif cfg.init:
         m, ck = load_model(cfg.init, map_location=device)
         if ck["model_config"] != config_to_dict(cfg.model):
@@ -522,8 +566,7 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
                     save_model(run / "best.pt", model, step=step, best=json.dumps(best))
             log.append(rec)
             if step % cfg.ckpt_every == 0 or step == end:
-                with open(run / "log.jsonl", "w") as f:
-                    f.write("".join(json.dumps(r) + "\n" for r in log))
+                write_log(run / "log.jsonl", log)
                 save_model(run / "last.pt", model, step=step, best=json.dumps(best),
                            optimizer=opt.state_dict())
                 plot_curve(log, run / "curve.png")
