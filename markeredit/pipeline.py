@@ -289,20 +289,33 @@ def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Seque
 
 
 def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | None = None,
-               threshold: int = 12) -> tuple[np.ndarray, np.ndarray]:
+               threshold: int = 12, name: str | os.PathLike | None = None,
+               noise_sigma: float = 3.0, noise_level: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
     """What the user drew on the keyframe: ``(rgb (H, W, 3), alpha (H, W) float32)``.
 
     With an RGBA layer its alpha is used; otherwise the pixels that differ from the keyframe
-    by more than ``threshold`` (any channel), cleaned of compression specks and feathered.
+    by more than ``threshold`` (any channel, lightly smoothed), near a change that survives a low-pass of
+    the difference: codec noise (a JPEG of the keyframe, its subsampled colour) is small,
+    high-frequency and everywhere, and averages out under a Gaussian of ``noise_sigma``
+    px, where a drawn edit, coherent, stays above ``noise_level``. Cleaned of specks and
+    feathered. ``name`` (the edit's file) is for the messages.
     """
+    who = f"{name}: " if name else ""
     if edit.shape != keyframe.shape:
-        raise ValueError(f"the edit is {edit.shape[1]}x{edit.shape[0]} but the keyframe is "
+        raise ValueError(f"{who}the edit is {edit.shape[1]}x{edit.shape[0]} but the keyframe is "
                          f"{keyframe.shape[1]}x{keyframe.shape[0]}")
     if edit_alpha is not None:
         return edit, edit_alpha.astype(np.float32)
-    diff = np.abs(edit.astype(np.int16) - keyframe.astype(np.int16)).max(-1) > threshold
+    signed = edit.astype(np.float32) - keyframe.astype(np.float32)
+    coherent = np.abs(cv2.GaussianBlur(signed, (0, 0), noise_sigma)).max(-1) > noise_level
+    near = cv2.dilate(coherent.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    # the edit's own outline, lightly smoothed: the codec's specks beside it fall below
+    diff = (np.abs(cv2.GaussianBlur(signed, (0, 0), 1.0)).max(-1) > threshold) & near.astype(bool)
     mask = cv2.morphologyEx(diff.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    if not mask.any():
+        noise = " beyond compression noise" if (np.abs(signed).max(-1) > threshold).any() else ""
+        raise ValueError(f"{who}the edit does not change the keyframe{noise} (nothing to propagate)")
     alpha = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 0.8)
     return edit, np.clip(alpha * 1.5, 0, 1)
 
@@ -364,8 +377,11 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
         if key is None:
             raise VideoError(f"{video}: could not decode frame {keyframe}")
         markers, layers, places = [], [], []
-        for (edit, edit_alpha), region in zip(edits, regions):
-            rgb, alpha = edit_layer(edit, key, edit_alpha)
+        for k, ((edit, edit_alpha), region) in enumerate(zip(edits, regions)):
+            name = inputs[k] if k < len(inputs) else f"edit {k}"
+            rgb, alpha = edit_layer(edit, key, edit_alpha, name=name)
+            if not (alpha > 0.05).any():
+                raise ValueError(f"{name}: the edit's layer is transparent everywhere (nothing to propagate)")
             x, y, w, h = region or default_region(alpha)
             if w < 8 or h < 8 or x < 0 or y < 0 or x + w > W or y + h > H:
                 raise ValueError(f"region {x},{y},{w},{h} is not inside the {W}x{H} frame")
