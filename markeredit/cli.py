@@ -142,13 +142,13 @@ def _check_outputs(a, photo: bool, media=(), others=()):
 
     from .video import check_video_output
 
+    check_outputs([(o, "-o" if what == "output" else what) for o, what in (*media, *others)],
+                  inputs=_inputs(a), overwrite=a.overwrite)
     for o, what in media:
         if o and photo:
             check_image_output(o, f"{what} (the input {a.video} is a photo)")
         elif o:
             check_video_output(o, what)
-    check_outputs([(o, "-o" if what == "output" else what) for o, what in (*media, *others)],
-                  inputs=_inputs(a), overwrite=a.overwrite)
     if "neural" in a.method:
         check_device(a.device)
 

@@ -1,0 +1,457 @@
+"""Bad input and faults: one line naming the file and the problem, a non-zero exit, and
+nothing left behind (no output, no temporary file, the inputs untouched)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_markeredit import clip  # noqa: F401  (the shared 12-frame clip fixture)
+
+
+def cli(module, *args, env=None, timeout=300, quiet=True):
+    e = {k: v for k, v in os.environ.items() if k != "MARKEREDIT_DEBUG"}
+    e.update(env or {})
+    extra = ["--quiet"] if quiet else []
+    return subprocess.run([sys.executable, "-m", module, *map(str, args), *extra], capture_output=True,
+                          text=True, timeout=timeout, env=e)
+
+
+def one_line(r, code, *words):
+    """The failure a user sees: exit ``code``, one line on stderr holding every word."""
+    assert r.returncode == code, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    for w in words:
+        assert str(w) in lines[0], lines[0]
+    return lines[0]
+
+
+def nothing_in(folder: Path, *keep):
+    left = sorted(p.name for p in folder.iterdir() if p.name not in keep)
+    assert left == [], left
+
+
+@pytest.fixture
+def out(tmp_path):
+    d = tmp_path / "out"
+    d.mkdir()
+    return d
+
+
+# ---------------------------------------------------------------------------- wrong kinds of output
+def test_a_photo_input_with_a_video_output(clip, out):  # noqa: F811
+    r = cli("markeredit", "insert-ad", clip / "marker.png", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "out.mp4")
+    one_line(r, 1, out / "out.mp4", "is a photo", ".png")
+    r = cli("markeredit", "track", clip / "marker.png", "--marker", clip / "marker.png",
+            "-o", out / "t.json", "--debug", out / "d.mp4")
+    one_line(r, 1, out / "d.mp4", "--debug", "is a photo")
+    nothing_in(out)
+
+
+def test_match_viz_must_be_a_picture(clip, out):  # noqa: F811
+    r = cli("nm_core", "match", clip / "marker.png", clip / "marker.png", "-o", out / "m.npz",
+            "--viz", out / "v.mp4", "--method", "sift-h", quiet=False)
+    one_line(r, 1, out / "v.mp4", "--viz")
+    nothing_in(out)
+
+
+@pytest.mark.parametrize("name", ["out.txt", "out"])
+def test_a_video_output_needs_a_video_suffix(clip, out, name):  # noqa: F811
+    t0 = time.time()
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / name)
+    one_line(r, 1, out / name, ".mp4")
+    assert time.time() - t0 < 30       # refused before any frame is processed
+    nothing_in(out)
+
+
+@pytest.mark.parametrize("args, word", [(["--stride", 0], "--stride"), (["--stride", -4], "--stride"),
+                                        (["--crf", 99], "--crf"), (["--crf", -3], "--crf")])
+def test_out_of_range_numbers_are_usage_errors(clip, out, args, word):  # noqa: F811
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", out / "t.json",
+            "--maps", out / "m.npz", *args)
+    one_line(r, 2, word, str(args[1]))
+    nothing_in(out)
+
+
+def test_crf_limits_are_accepted(clip, out):  # noqa: F811
+    from markeredit.video import probe
+
+    for crf in (0, 51):
+        r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+                "--ad", clip / "ad.png", "-o", out / f"c{crf}.mp4", "--crf", crf)
+        assert r.returncode == 0, r.stderr
+        assert probe(out / f"c{crf}.mp4").frames == 12
+    # lossless is much larger than the worst quality
+    assert (out / "c0.mp4").stat().st_size > 3 * (out / "c51.mp4").stat().st_size
+
+
+# ---------------------------------------------------------------------------- bad inputs
+def test_a_folder_given_as_a_marker(clip, out):  # noqa: F811
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", out, "--ad", clip / "ad.png",
+            "-o", out / "o.mp4")
+    one_line(r, 1, out, "is a folder")
+    nothing_in(out)
+
+
+def test_a_zero_frame_video_says_so(clip, out):  # noqa: F811
+    import imageio_ffmpeg
+
+    zero = out.parent / "zero.mp4"
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-i", clip / "clip.mp4",
+                    "-an", "-c:v", "copy", "-frames:v", "0", zero], check=True)
+    r = cli("markeredit", "insert-ad", zero, "--marker", clip / "marker.png", "--ad", clip / "ad.png",
+            "-o", out / "o.mp4")
+    one_line(r, 1, zero, "no frames")
+    nothing_in(out)
+
+
+def test_a_corrupt_map_in_eval_names_the_file(tmp_path):
+    d = tmp_path / "set"
+    r = cli("nm_core", "synth", "-o", d, "--n", 2, "--size", "64x48")
+    assert r.returncode == 0, r.stderr
+    bad = d / "0001" / "map.npy"
+    bad.write_bytes(b"\x93NUMPY" + os.urandom(300))
+    r = cli("nm_core", "eval", d, "--method", "sift-h")
+    one_line(r, 1, bad, "not a readable map")
+    import pickle
+
+    bad.write_bytes(pickle.dumps({"a": 1}))
+    r = cli("nm_core", "eval", d, "--method", "sift-h", "--json", tmp_path / "s.json")
+    one_line(r, 1, bad, "pickled")
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_a_wrong_size_edit_names_its_file(clip, out):  # noqa: F811
+    from nm_core.images import save_image
+
+    edit = out.parent / "small edit.png"
+    save_image(edit, np.zeros((100, 120, 3), np.uint8))
+    r = cli("markeredit", "propagate", clip / "clip.mp4", "--marker", edit, "-o", out / "o.mp4")
+    one_line(r, 1, edit, "120x100", "320x240")
+    nothing_in(out)
+
+
+def _keyframe(clip):
+    from markeredit.video import read_frames
+
+    return next(iter(read_frames(clip / "clip.mp4")))
+
+
+def test_a_jpeg_of_the_keyframe_is_no_edit(clip, out):  # noqa: F811
+    import cv2
+
+    from nm_core.images import load_image
+
+    key = _keyframe(clip)
+    plain, drawn = out.parent / "plain.jpg", out.parent / "drawn.jpg"
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(key, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 75])
+    buf.tofile(plain)
+    r = cli("markeredit", "propagate", clip / "clip.mp4", "--marker", plain, "-o", out / "o.mp4")
+    one_line(r, 1, plain, "does not change the keyframe", "compression noise")
+    nothing_in(out)
+    # a real mark saved the same way is still carried, and only the mark
+    marked = key.copy()
+    cv2.circle(marked, (160, 120), 18, (255, 30, 30), -1)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(marked, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 75])
+    buf.tofile(drawn)
+    from markeredit.pipeline import edit_layer
+
+    _, alpha = edit_layer(load_image(drawn), key)
+    truth = np.zeros(key.shape[:2], np.uint8)
+    cv2.circle(truth, (160, 120), 18, 1, -1)
+    got = alpha > 0.5
+    assert (got & truth.astype(bool)).sum() > 0.95 * truth.sum()
+    assert got.sum() < 1.6 * truth.sum(), got.sum() / truth.sum()   # not the frame's noise
+    r = cli("markeredit", "propagate", clip / "clip.mp4", "--marker", drawn, "-o", out / "o.mp4")
+    assert r.returncode == 0, r.stderr
+
+
+def test_device_cuda_without_cuda(clip, out):  # noqa: F811
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "o.mp4", "--method", "neural", "--device", "cuda")
+    one_line(r, 1, "--device cuda", "no CUDA")
+    r = cli("nm_core", "match", clip / "marker.png", clip / "marker.png", "-o", out / "m.npz",
+            "--device", "cuda", quiet=False)
+    one_line(r, 1, "--device cuda", "no CUDA")
+    nothing_in(out)
+
+
+# ---------------------------------------------------------------------------- outputs against each other
+def test_outputs_that_collide_are_refused_before_work(clip, out):  # noqa: F811
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "a.mp4", "--debug", out / "a.mp4")
+    one_line(r, 1, out / "a.mp4", "two outputs", "-o", "--debug")
+    nothing_in(out)
+    (out / "t.json").write_text("mine")
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "-o", out / "t.json", "--csv", out / "t.json", "--overwrite")
+    one_line(r, 1, out / "t.json", "two outputs", "--csv")
+    assert (out / "t.json").read_text() == "mine"
+
+
+def test_a_secondary_output_over_an_input_is_refused(clip, out):  # noqa: F811
+    before = (clip / "ad.png").read_bytes()
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "a.mp4", "--debug", clip / "ad.png", "--overwrite")
+    one_line(r, 1, clip / "ad.png", "same file as the input")
+    assert (clip / "ad.png").read_bytes() == before
+    import shutil
+
+    mine = out.parent / "my marker.png"
+    shutil.copy(clip / "marker.png", mine)
+    before = mine.read_bytes()
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", mine,
+            "-o", out / "t.json", "--csv", mine, "--overwrite")
+    one_line(r, 1, mine, "same file as the input")
+    assert mine.read_bytes() == before
+    nothing_in(out)
+
+
+def _unwritable(tmp_path: Path) -> Path:
+    """A folder this process cannot create files in, as root too (root passes permission
+    bits, so sysfs stands in for a read-only mount)."""
+    if os.geteuid() == 0:
+        if os.access("/sys", os.F_OK):
+            try:
+                open("/sys/.write-test", "w").close()
+            except OSError:
+                return Path("/sys")
+        pytest.skip("no unwritable folder for root here")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    return ro
+
+
+def test_an_unwritable_output_folder_is_named_before_work(clip, tmp_path):  # noqa: F811
+    ro = _unwritable(tmp_path)
+    t0 = time.time()
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", ro / "t.json")
+    line = one_line(r, 1, f"{ro}: folder is not writable")
+    assert ".part" not in line
+    assert time.time() - t0 < 30
+    # a secondary output's folder too, and then the main one is not written either
+    ok = tmp_path / "ok"
+    ok.mkdir()
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", ok / "t.json",
+            "--csv", ro / "t.csv")
+    one_line(r, 1, f"{ro}: folder is not writable")
+    nothing_in(ok)
+
+
+def _fake_ffmpeg(tmp_path: Path) -> dict:
+    """An ffmpeg that fails, as a full disk or a broken encoder would, when it encodes to a
+    file whose name holds FAIL; every other call is the real one."""
+    import imageio_ffmpeg
+
+    script = tmp_path / "ffmpeg"
+    script.write_text(f"""#!/bin/sh
+for a in "$@"; do last="$a"; done
+case "$last" in
+  *FAIL*) head -c 500000 > /dev/null
+          echo "[libx264 @ 0x5555] frame I:1 Avg QP:20" >&2
+          echo "Error writing trailer: No space left on device (simulated)" >&2
+          exit 1;;
+esac
+exec "{imageio_ffmpeg.get_ffmpeg_exe()}" "$@"
+""")
+    script.chmod(0o755)
+    return {"IMAGEIO_FFMPEG_EXE": str(script)}
+
+
+def test_an_encoder_that_dies_is_one_line_with_its_message(clip, out):  # noqa: F811
+    env = _fake_ffmpeg(out.parent)
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "FAIL.mp4", env=env)
+    line = one_line(r, 1, out / "FAIL.mp4", "No space left on device (simulated)")
+    assert "Broken pipe" not in line and ".part" not in line
+    nothing_in(out)
+
+
+def test_all_outputs_land_or_none(clip, out):  # noqa: F811
+    """The debug video fails after the main output is complete: neither lands, and a rerun
+    without it is not refused as 'output exists'."""
+    env = _fake_ffmpeg(out.parent)
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "a.mp4", "--debug", out / "FAIL debug.mp4", env=env)
+    one_line(r, 1, "FAIL debug.mp4")
+    nothing_in(out)
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", out / "t.json",
+            "--csv", out / "t.csv", "--maps", out / "m.npz", "--debug", out / "FAIL.mp4", env=env)
+    one_line(r, 1, "FAIL.mp4")
+    nothing_in(out)
+    r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
+            "--ad", clip / "ad.png", "-o", out / "a.mp4")
+    assert r.returncode == 0, r.stderr
+
+
+def test_a_full_disk_on_a_longer_clip_names_the_output(tmp_path):
+    """300 frames of noise under a file-size limit: the encoder dies midway."""
+    import resource
+
+    import imageio_ffmpeg
+
+    from nm_core.images import save_image
+
+    d = tmp_path / "in"
+    d.mkdir()
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f", "lavfi", "-i",
+                    "nullsrc=s=96x64:r=30,geq=random(1)*255:128:128", "-frames:v", "300",
+                    "-c:v", "libx264", "-crf", "30", "-pix_fmt", "yuv420p", d / "noise.mp4"], check=True)
+    save_image(d / "m.png", np.random.default_rng(0).integers(0, 255, (40, 40, 3), dtype=np.uint8))
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+
+    r = subprocess.run([sys.executable, "-m", "markeredit", "insert-ad", str(d / "noise.mp4"), "--marker",
+                        str(d / "m.png"), "--ad", str(d / "m.png"), "-o", str(out / "a.mp4"), "--crf", "0",
+                        "--method", "sift-h", "--quiet"],
+                       capture_output=True, text=True, preexec_fn=limit, timeout=600)
+    line = one_line(r, 1, out / "a.mp4", "writing")
+    assert "Broken pipe" not in line and ".part" not in line
+    nothing_in(out)
+
+
+# ---------------------------------------------------------------------------- signals
+@pytest.fixture(scope="module")
+def long_clip(tmp_path_factory):
+    """90 frames of the sliding poster: long enough to interrupt midway."""
+    import imageio_ffmpeg
+
+    from test_markeredit import BG, render
+    from nm_core.images import save_image
+    from nm_core.synth.posters import make_poster
+
+    d = tmp_path_factory.mktemp("long")
+    marker = make_poster(np.random.default_rng(0), 240, 320)
+    save_image(d / "marker.png", marker)
+    w = imageio_ffmpeg.write_frames(str(d / "clip.mp4"), (320, 240), fps=10, quality=None,
+                                    output_params=["-crf", "16"], macro_block_size=1, ffmpeg_log_level="error")
+    w.send(None)
+    frames = [render(marker, BG, t % 12) for t in range(90)]
+    for f in frames:
+        w.send(np.ascontiguousarray(f))
+    w.close()
+    edit = frames[60].copy()
+    edit[100:130, 140:180] = (250, 20, 20)
+    save_image(d / "edit.png", edit)
+    return d
+
+
+@pytest.mark.parametrize("command", ["insert-ad", "propagate"])
+@pytest.mark.parametrize("sig", ["SIGHUP", "SIGTERM", "SIGINT"])
+def test_a_signal_midway_removes_every_temporary_file(long_clip, tmp_path, command, sig):
+    out, tmp = tmp_path / "out", tmp_path / "tmp"
+    out.mkdir()
+    tmp.mkdir()
+    if command == "insert-ad":
+        args = ["insert-ad", long_clip / "clip.mp4", "--marker", long_clip / "marker.png",
+                "--ad", long_clip / "marker.png"]
+    else:    # the keyframe late in the clip: the frames before it go to a temporary file
+        args = ["propagate", long_clip / "clip.mp4", "--marker", long_clip / "edit.png", "--keyframe", 60]
+    p = subprocess.Popen([sys.executable, "-m", "markeredit", *map(str, args), "-o", str(out / "o.mp4"),
+                          "--method", "sift-h", "--quiet"],
+                         stderr=subprocess.PIPE, text=True, env=dict(os.environ, TMPDIR=str(tmp)))
+    deadline = time.time() + 120
+    watch = tmp if command == "propagate" else out
+    while not any(watch.rglob("*")) and time.time() < deadline and p.poll() is None:
+        time.sleep(0.02)   # the temporary data exists: the run is midway
+    time.sleep(0.3)
+    p.send_signal(getattr(signal, sig))
+    rc = p.wait(timeout=120)
+    err = p.stderr.read()
+    assert rc == 128 + getattr(signal, sig), (rc, err)
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    nothing_in(out)
+    assert list(tmp.rglob("*")) == []
+
+
+# ---------------------------------------------------------------------------- training
+def test_train_refuses_no_steps_and_a_missing_checkpoint(tmp_path):
+    for steps in (0, -3):
+        r = cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run", "--steps", steps)
+        one_line(r, 2, "--steps", str(steps))
+    assert not (tmp_path / "run").exists()
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run", "--resume")
+    one_line(r, 1, tmp_path / "run" / "last.pt", "no checkpoint to resume")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_truncated_log_is_named_and_a_checkpoint_warns_nothing(tmp_path):
+    run = tmp_path / "run"
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--stop-after", 4)
+    assert r.returncode == 0, r.stderr
+    assert "Warning" not in r.stderr and "legend" not in r.stderr, r.stderr
+    assert r.stderr.strip() == "", r.stderr
+    text = (run / "log.jsonl").read_text()
+    assert [json.loads(l)["step"] for l in text.splitlines()] == [1, 2, 3, 4]
+    (run / "log.jsonl").write_text(text[: len(text) - 25])
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--resume")
+    one_line(r, 1, run / "log.jsonl", "line 4")
+    assert not any(p.name.startswith(".") for p in run.iterdir())
+
+
+# ---------------------------------------------------------------------------- reporting
+def test_verbose_and_the_debug_variable_show_the_traceback(clip, out):  # noqa: F811
+    args = ["track", clip / "clip.mp4", "--marker", out / "missing.png", "-o", out / "t.json"]
+    one_line(cli("markeredit", *args), 1, "missing.png", "no such file")
+    for r in (cli("markeredit", *args, "--verbose"), cli("markeredit", *args, env={"MARKEREDIT_DEBUG": "1"})):
+        assert r.returncode == 1
+        assert "Traceback (most recent call last)" in r.stderr and "ImageError" in r.stderr, r.stderr
+        assert r.stderr.strip().splitlines()[-1].startswith("markeredit: error:")
+
+
+def test_an_unexpected_exception_is_one_line_that_says_so(capsys):
+    import argparse
+
+    from nm_core.cli import dispatch
+
+    def buggy(a):
+        raise TypeError("unsupported operand")
+
+    p = argparse.ArgumentParser(prog="tool")
+    p.add_subparsers(dest="command").add_parser("go")
+    assert dispatch("markeredit", p, {"go": buggy}, ["go"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["markeredit: error: internal error, TypeError: unsupported operand "
+                   "(run with --verbose for the traceback)"]
+    p = argparse.ArgumentParser(prog="tool")
+    p.add_subparsers(dest="command").add_parser("go")
+    assert dispatch("markeredit", p, {"go": buggy}, ["--verbose", "go"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "in buggy" in err
+
+
+def test_version():
+    import markeredit
+    import nm_core
+
+    r = cli("markeredit", "--version", quiet=False)
+    assert r.returncode == 0 and r.stdout.strip() == f"markeredit {markeredit.__version__}"
+    r = cli("nm_core", "--version", quiet=False)
+    assert r.returncode == 0 and r.stdout.strip() == f"nm_core {nm_core.__version__}"
+
+
+def test_warnings_go_through_logging(clip, out):  # noqa: F811
+    """A marker never found: one warning line, as the logging formatter writes it."""
+    from nm_core.images import save_image
+
+    save_image(out.parent / "flat.png", np.full((60, 80, 3), 90, np.uint8))
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", out.parent / "flat.png", "-o", out / "t.json")
+    assert r.returncode == 3
+    assert r.stderr.strip() == f"markeredit: warning: the marker {out.parent / 'flat.png'} was not found in {clip / 'clip.mp4'}"
