@@ -23,8 +23,8 @@ class ModelConfig:
 MODEL_PRESETS = {
     # Trains and runs on a 2-core CPU; the shipped default.
     "small": ModelConfig(),
-    # The paper's CNN variant at RAFT's sizes (the Twins-SVT encoder needs pretrained
-    # weights that cannot be downloaded here).
+    # The paper's CNN variant at RAFT's sizes (its Twins-SVT encoder needs ImageNet-pretrained
+    # weights, which the project does not ship).
     "paper": ModelConfig(work_size=(480, 640), encoder_dims=(64, 96, 128), feature_dim=256,
                          hidden_dim=128, context_dim=128, corr_levels=4, corr_radius=4, iters=12),
 }
