@@ -455,3 +455,66 @@ def test_warnings_go_through_logging(clip, out):  # noqa: F811
     r = cli("markeredit", "track", clip / "clip.mp4", "--marker", out.parent / "flat.png", "-o", out / "t.json")
     assert r.returncode == 3
     assert r.stderr.strip() == f"markeredit: warning: the marker {out.parent / 'flat.png'} was not found in {clip / 'clip.mp4'}"
+
+
+# ---------------------------------------------------------------------------- posed pairs a user brings
+def _scene(root: Path, extra=None) -> Path:
+    """A MegaDepth scene_info file in the D2-Net / LoFTR layout (object arrays)."""
+    (root / "scene_info").mkdir(parents=True)
+    def objects(*items):
+        a = np.empty(len(items), dtype=object)
+        a[:] = list(items)
+        return a
+
+    paths = objects("a.jpg", None, "b.jpg")
+    K = objects(np.eye(3) * 500, None, np.eye(3) * 400)
+    T = objects(np.eye(4), None, np.eye(4))
+    pairs = np.empty(2, dtype=object)
+    pairs[0] = ((0, 2), np.float64(0.5), np.arange(4))
+    pairs[1] = ((0, 1), 0.9, None)
+    arrays = dict(image_paths=paths, intrinsics=K, poses=T, pair_infos=pairs, depth_paths=paths)
+    if extra is not None:
+        arrays["depth_paths"] = objects("a.h5", extra, "b.h5")
+    f = root / "scene_info" / "0001.npz"
+    np.savez(f, **arrays)
+    return f
+
+
+class _Payload:
+    """What a crafted scene file would hide: a call run on unpickling."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch '{self.marker}'",))
+
+
+def test_scene_files_are_read_without_unpickling_code(tmp_path):
+    from nm_core.sfm import UntrustedPickle, read_megadepth
+
+    _scene(tmp_path / "good")
+    views, pairs = read_megadepth(tmp_path / "good")
+    assert pairs == [(0, 2)]
+    assert views[0].path == tmp_path / "good" / "a.jpg" and views[2].K[0, 0] == 400
+    marker = tmp_path / "ran"
+    f = _scene(tmp_path / "bad", extra=_Payload(str(marker)))
+    with pytest.raises(UntrustedPickle, match="--trust-sfm") as e:
+        read_megadepth(tmp_path / "bad")
+    assert str(f) in str(e.value) and "system" in str(e.value)
+    assert not marker.exists()
+    # trusted, a file with objects beyond numpy's is read as before
+    from fractions import Fraction
+
+    _scene(tmp_path / "odd", extra=Fraction(1, 3))
+    with pytest.raises(UntrustedPickle):
+        read_megadepth(tmp_path / "odd")
+    views, _ = read_megadepth(tmp_path / "odd", trust=True)
+    assert len(views) == 3
+
+
+def test_train_names_an_untrusted_scene_file(tmp_path):
+    f = _scene(tmp_path / "bad", extra=_Payload(str(tmp_path / "ran")))
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run", "--sfm", tmp_path / "bad")
+    one_line(r, 1, f, "--trust-sfm")
+    assert not (tmp_path / "ran").exists()
