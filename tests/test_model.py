@@ -53,6 +53,16 @@ def test_bad_checkpoints_are_clear_errors(tmp_path):
         load_model(tmp_path / "nope.pt")
 
 
+def _initial_weights(cfg):
+    """The weights a run of ``cfg`` starts from (train seeds torch before building the net)."""
+    torch.manual_seed(cfg.seed)
+    return MarkerNet(cfg.model).state_dict()
+
+
+def _distance(a: dict, b: dict) -> float:
+    return float(sum((a[k].float() - b[k].float()).abs().sum() for k in a if a[k].is_floating_point()))
+
+
 def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     cfg = TRAIN_PRESETS["tiny"]
     train(cfg, tmp_path / "full", quiet=True)
@@ -62,6 +72,9 @@ def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)["model"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    # and the weights did train: equal runs that never moved would pass the above
+    moved = _distance(a, _initial_weights(cfg))
+    assert moved > 1e-3, moved
     log = [json.loads(l) for l in (tmp_path / "split" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == list(range(1, cfg.steps + 1))
     assert (tmp_path / "split" / "curve.png").exists() and (tmp_path / "split" / "config.json").exists()
@@ -96,12 +109,17 @@ def test_a_nan_loss_stops_training_with_its_step(tmp_path, monkeypatch):
     def poisoned(*a, **k):
         calls.append(1)
         loss = real(*a, **k)
-        return loss * float("nan") if len(calls) >= 2 else loss
+        return loss * float("nan") if len(calls) >= 3 else loss
 
     monkeypatch.setattr(T, "sequence_l1_loss", poisoned)
-    cfg = dataclasses.replace(TRAIN_PRESETS["tiny"], p_sed=0.0)
-    with pytest.raises(FloatingPointError, match="at step 1"):
+    cfg = dataclasses.replace(TRAIN_PRESETS["tiny"], p_sed=0.0, p_fine=0.0, ckpt_every=2)
+    with pytest.raises(FloatingPointError, match="at step 2"):
         train(cfg, tmp_path / "nan", quiet=True)
+    # its last checkpoint holds the two good steps: trained weights, no NaN in them
+    ck = torch.load(tmp_path / "nan" / "last.pt", weights_only=True)
+    assert ck["step"] == 2
+    assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+    assert _distance(ck["model"], _initial_weights(cfg)) > 1e-3
 
 
 def test_fine_tuning_starts_from_the_given_weights(tmp_path):
@@ -114,6 +132,13 @@ def test_fine_tuning_starts_from_the_given_weights(tmp_path):
     b = torch.load(tmp_path / "tuned" / "last.pt", weights_only=True)["model"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    # with a learning rate it moves from there, a little: far less than the base run moved
+    # from the fresh weights (a run that ignored --init would start from those)
+    train(dataclasses.replace(cfg, init=str(tmp_path / "base" / "last.pt"), steps=2),
+          tmp_path / "tuned2", quiet=True)
+    c = torch.load(tmp_path / "tuned2" / "last.pt", weights_only=True)["model"]
+    fresh = _initial_weights(cfg)
+    assert 0 < _distance(c, a) < 0.5 * _distance(a, fresh), (_distance(c, a), _distance(a, fresh))
     other = dataclasses.replace(cfg, model=dataclasses.replace(TINY_MODEL, hidden_dim=24),
                                 init=str(tmp_path / "base" / "last.pt"))
     with pytest.raises(ValueError, match="another model config"):
