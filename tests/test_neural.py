@@ -81,10 +81,41 @@ def test_shipped_weights_find_a_planar_marker():
     from nm_core.metrics import endpoint_error, pck
     from nm_core.synth.warps import WarpConfig
 
+    from nm_core.geometry import homography_map
+    from nm_core.train import perturbed_homography
+
     cfg = replace(config_for("none", (480, 640)), warp=WarpConfig(kinds=("homography",)))
     p = make_pair(ImagePool("builtin:test"), cfg, 11, 0)
-    c = nm_core.load_matcher("neural").match(p.marker, p.image)
+    m = nm_core.load_matcher("neural")
+    c = m.match(p.marker, p.image)
     assert pck(endpoint_error(c.map, p.map), p.valid, 3) > 0.9
+    # The match above may be the SIFT+H start kept as it is; the network's own part is
+    # the refinement: from starts whose corners are 4 px off, it must find the marker.
+    score = lambda x, t: pck(endpoint_error(x, p.map), p.valid, t)
+    for seed in range(2):
+        H0 = perturbed_homography(p.map, p.valid, np.random.default_rng(seed), (4.0, 4.0, 4.0))
+        refined, _ = m.refine(p.marker, p.image, H0)
+        start = homography_map(H0, *p.marker.shape[:2])
+        assert score(refined, 3) > 0.9 and score(refined, 1) > 0.5, (score(refined, 1), score(refined, 3))
+        assert score(refined, 1) > score(start, 1) + 0.4
+
+
+@pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
+def test_the_shipped_refinement_beats_its_sift_start_on_bent_pairs():
+    """Thin-plate-spline pairs: a homography cannot follow the bend, the refinement can."""
+    from dataclasses import replace
+
+    from nm_core.metrics import endpoint_error, pck
+    from nm_core.synth.warps import WarpConfig
+
+    cfg = replace(config_for("none", (480, 640)), warp=WarpConfig(kinds=("tps",)))
+    neural, sift = nm_core.load_matcher("neural"), nm_core.load_matcher("sift-h")
+    gains = []
+    for i in (0, 2):
+        p = make_pair(ImagePool("builtin:test"), cfg, 11, i)
+        a, b = (pck(endpoint_error(m.match(p.marker, p.image).map, p.map), p.valid, 3) for m in (neural, sift))
+        gains.append(a - b)
+    assert min(gains) > 0.2, gains
 
 
 @pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
