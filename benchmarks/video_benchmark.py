@@ -1,9 +1,11 @@
 """Video benchmark with ground truth: insert-ad and track against a per-frame SIFT+H paste.
 
 Renders test videos from real photos (scikit-image's bundled samples): a poster moving in
-perspective over a panning background, in four variants (planar; strong lighting change over
+perspective over a panning background, in six variants (planar; strong lighting change over
 time and across the poster, down to 30% of the marker's brightness; bending; moving
-occluders, a pole and a hand, passing in front of it), each with a ground-truth twin in which
+occluders, a pole and a hand, passing in front of it; motion blur; dim: light down to 20% of
+full with a side light sweeping across and shading over the poster, and sensor noise that
+grows from 2 to 8 levels as the light falls), each with a ground-truth twin in which
 the poster is already replaced by the ad (same pose, bend, lighting, occluders and noise).
 Then runs `markeredit insert-ad` (also with `--relight off` on the lighting variant and
 `--occlusion off` on the occluded one) and `markeredit track` and reports, beside a
@@ -50,13 +52,33 @@ class Variant:
     bending: bool = False
     occluders: bool = False
     blur: bool = False        # the shutter stays open the whole frame interval: motion blur
+    dim: bool = False         # light down to 20%, a moving side light, sensor noise that grows as it falls
     extra: tuple[tuple[str, ...], ...] = ()    # further insert-ad runs, by their extra options
 
 
 VARIANTS = (Variant("planar", extra=(("--grain", "on"),)), Variant("lighting", lighting=True, extra=(("--relight", "off"),)),
             Variant("bending", bending=True),
             Variant("occluded", occluders=True, extra=(("--occlusion", "off"),)),
-            Variant("motion-blur", blur=True, extra=(("--motion-blur", "off"),)))
+            Variant("motion-blur", blur=True, extra=(("--motion-blur", "off"),)),
+            Variant("dim", dim=True))
+
+
+def dim_light(t: float, seed: int) -> tuple[np.ndarray, float]:
+    """The dim variant's light at time t: ``(gain (H, W), light level)``. The level falls from
+    full to 20% and back; a side light sweeps across the frame (one side up to 3 times as
+    bright as the other) over shading blobs."""
+    level = 1.0 - 0.8 * np.sin(np.pi * t)
+    xs = np.linspace(-1, 1, W, dtype=np.float32)[None, :]
+    ys = np.linspace(-1, 1, H, dtype=np.float32)[:, None]
+    a = 2 * np.pi * t
+    side = np.exp(0.55 * (xs * np.cos(a) + 0.6 * ys * np.sin(a)))
+    return level * side * shading_field(np.random.default_rng(seed + 7), H, W, 0.3), float(level)
+
+
+def sensor_noise(level: float) -> float:
+    """Sigma (8-bit levels) of the camera's noise at a light level: a real sensor's gain
+    rises as the light falls, and its noise with it (2 levels in full light, 8 at 20%)."""
+    return 2.0 + 6.0 * (1.0 - level) / 0.8
 
 
 def occluders(t: float, texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +161,12 @@ def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: 
                 # light falls to 30% of the marker's brightness and sweeps across the poster
                 gain = (1.0 - 0.7 * np.sin(np.pi * t)) * shading_field(np.random.default_rng(seed), H, W, 0.4)
                 f = f * gain[..., None]
-            noise = np.random.default_rng([seed, i]).normal(0, 2.0, f.shape)
+            sigma = 2.0
+            if variant.dim:
+                gain, level = dim_light(t, seed)
+                f = f * gain[..., None]
+                sigma = sensor_noise(level)
+            noise = np.random.default_rng([seed, i]).normal(0, sigma, f.shape)
             frames.append(np.clip(f + noise + 0.5, 0, 255).astype(np.uint8))
         writer.write(frames[0])
         twin[i] = frames[1]

@@ -17,6 +17,7 @@ from nm_core.synth.photometric import motion_blur
 from .occlusion import OcclusionMatte, channel_max
 from .tracker import TrackState
 from .track import marker_corners
+from .warpmap import untangle
 
 FITS = ("stretch", "contain", "cover")
 PLAINLY_NOT_MARKER = 42.0   # 8-bit levels off the relit marker: surely something else (an occluder)
@@ -75,11 +76,14 @@ def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple
     Returns ``(roi, coords (y1-y0, x1-x0, 2))`` with NaN where the marker is absent, or None.
     planar: use the homography only, ignoring the dense map's bends. outside: also the pixels
     up to this many marker pixels (at most 1) beyond the outline, which it partly covers.
+    The dense map is drawn through with its folds and runaway stretches repaired (see
+    ``warpmap.untangle``): nothing lands off the surface.
     """
     hm, wm = marker_hw
     H, W = frame_hw
     planar = planar or state.map is None
-    roi = _roi(None if planar else state.map, state.homography, hm, wm, H, W, pad)
+    m = None if planar else untangle(state.map, state.homography)
+    roi = _roi(m, state.homography, hm, wm, H, W, pad)
     if roi is None:
         return None
     x0, y0, x1, y1 = roi
@@ -90,7 +94,7 @@ def marker_coords(state: TrackState, marker_hw: tuple[int, int], frame_hw: tuple
     else:
         # Shift the map into the ROI's frame so that only the ROI is inverted.
         shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
-        p = invert_map(state.map - np.float32([x0, y0]), (y1 - y0, x1 - x0),
+        p = invert_map(m - np.float32([x0, y0]), (y1 - y0, x1 - x0),
                        init_h=shift @ state.homography, outside=outside)
     return roi, p
 
@@ -299,6 +303,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     border = np.minimum.reduce([p[..., 0] + 0.5, wm - 0.5 - p[..., 0], p[..., 1] + 0.5, hm - 0.5 - p[..., 1]])
     feather = np.clip(0.5 + np.nan_to_num(border, nan=-1e6) * scale / max(edge_px, 1e-6), 0, 1)
     a = a * feather
+    conf = None
     if state.confidence is not None and state.map is not None and not planar:
         conf = np.where(on, sample_replicate(state.confidence.astype(np.float32), p), 0.0)
         a = a * np.clip(conf * 2 - 0.5, 0, 1)
@@ -319,10 +324,14 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             clean = covered & ~rough
             light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
+            variants: tuple[np.ndarray, ...] = ()
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
+                speed, angle = float(np.hypot(*motion)), float(np.arctan2(motion[1], motion[0]))
+                if occlusion is not None and speed >= 1.5:
+                    # a bending or turning surface blurs unevenly: the matte may find any of these
+                    variants = (expected, *(motion_blur(expected, f * speed, angle) for f in (0.5, 1.0)))
                 if L > 0:
-                    angle = float(np.arctan2(motion[1], motion[0]))
                     expected = motion_blur(expected, L, angle)
                     # premultiplied, so the outline blurs without dark fringes
                     ab = motion_blur(a, L, angle)
@@ -331,7 +340,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     a = ab
             if occlusion is not None:
                 # judged on the marker itself: the pixels beyond its outline are half background
-                matte = occlusion((x0, y0, x1, y1), roi, expected, np.where((border >= 0)[..., None], p, np.nan))
+                matte = occlusion((x0, y0, x1, y1), roi, expected, np.where((border >= 0)[..., None], p, np.nan),
+                                  confidence=conf, variants=variants)
             if relight:
                 col = light(col)
             if grain:

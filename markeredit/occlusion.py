@@ -1,15 +1,24 @@
 """The occlusion matte: what stands in front of the marker stays in front of the insert.
 
 Where the frame disagrees with the marker as it should look there (the printed marker,
-warped and relit by the frame's own light), something covers it. The disagreement is
-measured outside the envelope of the marker's values within a couple of pixels (so that a
-slightly misregistered marker is not mistaken for an occluder) against a tolerance that
-grows with the marker's local contrast, turned into a soft matte, cleaned of specks and of
-blobs that a small shift of the marker explains (local misregistration), holes
-filled (an occluder that happens to look like the marker under it), and kept stable over time
-by hysteresis: a marker pixel that was covered in the last frame needs less evidence to
-stay covered, so the matte's border does not flicker, and nothing trails a moving
-occluder (there is no averaging over frames).
+warped and relit by the frame's own light), something covers it. What a real camera does to
+an uncovered surface must not count:
+
+- light: the compositor's smooth light is refined over a few pixels (shading across a bend)
+  and white added to every channel alike is a highlight, not an occluder;
+- blur: the frame is compared with the marker under each blur it may show (defocus, and the
+  motion blur along the marker's motion), and the closest counts;
+- misregistration: blobs that one small shift of the marker explains are dropped;
+- noise and compression: the tolerance grows with the marker's local contrast, specks are
+  dropped, and a less certain track is judged more leniently.
+
+What is left must also behave like a real occluder (in a video): it comes in over the
+marker's outline (or the frame's edge) and persists, moving on from where it was; a blob that
+appears in the middle of the surface and blinks out again is dropped. When unsure, the edit
+shows: a missed fingertip is a small flaw, an eaten edit a ruined shot. The matte's holes are
+filled (an occluder that happens to look like the marker under it), and it is kept stable by
+hysteresis: a marker pixel covered in the last frame needs less evidence to stay covered, so
+the border does not flicker, and nothing trails a moving occluder (no averaging over frames).
 """
 from __future__ import annotations
 
@@ -31,12 +40,35 @@ class OcclusionConfig:
     min_area: int = 40      # covered blobs smaller than this (frame pixels) are noise
     shift: int = 4          # a blob that the marker shifted by up to this many pixels explains ...
     explained: float = 0.7  # ... over this share of it is misregistration, not an occluder
+    blurs: tuple[float, ...] = (1.0, 2.0)   # defocus (Gaussian sigmas, frame px) the frame may show
+    local: float = 0.02     # local light: gain fitted over this share of the ROI's diagonal ...
+    local_range: float = 1.6  # ... within this factor either way of the global light
+    rim: int = 6            # frame pixels inside the outline (or the frame's edge) an occluder enters by
+    persist: float = 0.1    # share of a blob over last frame's matte that makes it the same occluder
+    unsure: float = 0.4     # track confidence below which the tolerance doubles (linearly from 1)
 
 
 def channel_max(a: np.ndarray) -> np.ndarray:
     """The largest of the 3 channels of ``a`` ``(..., 3)`` -> ``(...)`` (several times faster
     than ``a.max(-1)``, which reduces along the contiguous axis)."""
     return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
+
+
+PLAIN = 3.0         # times the noise tolerance: plainly not the marker, left out of the local light
+SATURATED = 250.0   # a channel this bright may be clipped by the sensor
+
+
+def highlight_misfit(frame: np.ndarray, expected: np.ndarray) -> np.ndarray:
+    """How far ``frame`` ``(h, w, 3)`` is from ``expected`` plus white light (a specular
+    highlight adds the light's colour to every channel alike) ``(h, w)``: the spread of the
+    added light across the channels the sensor did not clip; ``inf`` where light was taken
+    away, not added. An occluder adds a colour of its own, not white."""
+    r = frame - expected
+    free = frame < SATURATED
+    big = np.where(free, r, -1e6).max(-1)
+    small = np.where(free, r, 1e6).min(-1)
+    spread = np.where(free.any(-1), big - small, 0.0)
+    return np.where(r.min(-1) > 0, np.maximum(spread, 0.0), np.inf).astype(np.float32)
 
 
 def is_grey(picture: np.ndarray) -> bool:
@@ -62,10 +94,11 @@ class OcclusionMatte:
     """The matte of one marker through a video; call once per frame, in order."""
 
     def __init__(self, marker_hw: tuple[int, int], config: OcclusionConfig = OcclusionConfig(),
-                 grey: bool = False):
+                 grey: bool = False, still: bool = False):
         """grey: the marker is a grey picture (see ``is_grey``); it says nothing of colour, so
-        cover is judged by luma alone."""
-        self.cfg, self.grey = config, grey
+        cover is judged by luma alone. still: one photo, not a video: nothing is known of how
+        an occluder came in, so everything plainly not the marker covers it."""
+        self.cfg, self.grey, self.still = config, grey, still
         c = config.cell
         self.grid = (-(-marker_hw[0] // c), -(-marker_hw[1] // c))
         self.prev = np.zeros(self.grid, np.float32)   # last matte, in marker cells
@@ -101,24 +134,74 @@ class OcclusionMatte:
                 core[lab == k] = 0
         return core
 
+    def _local_light(self, frame: np.ndarray, expected: np.ndarray, on: np.ndarray) -> np.ndarray:
+        """The frame's light on the marker at a finer scale than the compositor's: the gain
+        ``(h, w, 1)`` that takes ``expected`` to ``frame`` over a few pixels, fitted on what
+        is plainly the marker and bounded around 1 (the shading and highlights a bent,
+        glossy surface shows across a few of its pixels)."""
+        cfg = self.cfg
+        w = (on & (channel_max(np.abs(frame - expected)) < PLAIN * cfg.noise)).astype(np.float32)
+        sigma = max(3.0, cfg.local * float(np.hypot(*on.shape)))
+        # one gain for all channels: shading dims a print, it does not recolour it
+        num = cv2.GaussianBlur(frame.sum(-1) * w, (0, 0), sigma)[..., None]
+        den = cv2.GaussianBlur(expected.sum(-1) * w, (0, 0), sigma)[..., None]
+        support = cv2.GaussianBlur(w, (0, 0), sigma)[..., None]
+        gain = np.clip((num + 1.0) / (den + 1.0), 1.0 / cfg.local_range, cfg.local_range)
+        # 1 where there is little to fit on (inside a large occluder)
+        return 1.0 + (gain - 1.0) * np.clip(support / 0.2, 0.0, 1.0)
+
+    def _entered(self, core: np.ndarray, on: np.ndarray, was: np.ndarray) -> np.ndarray:
+        """Keep the blobs of ``core`` ``(h, w)`` uint8 that a real occluder makes: those that
+        reach the marker's outline (or the frame's edge, where the marker runs off it), which
+        is where anything in front of it comes in from, and those over the last frame's matte
+        (one that came in earlier, moved on). What appears in the middle of an uncovered
+        surface and blinks out again is what the camera does to it: blur, glare, a fold."""
+        if not core.any():
+            return core
+        r = self.cfg.rim
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        inner = cv2.erode(on.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        rim = on & ~inner.astype(bool)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+        touches = np.bincount(lab[rim], minlength=n) > 0
+        over = np.bincount(lab[was], minlength=n)
+        keep = touches | (over >= self.cfg.persist * stats[:, cv2.CC_STAT_AREA])
+        keep[0] = False
+        return keep[lab].astype(np.uint8)
+
     def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
-                 p: np.ndarray) -> np.ndarray:
+                 p: np.ndarray, confidence: np.ndarray | None = None,
+                 variants: tuple[np.ndarray, ...] = ()) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
-        p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker).
+        p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
+        confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
+        variants: further versions of ``expected`` the frame may show (motion-blurred ones).
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         if self.grey:
-            frame = np.repeat(frame.mean(-1, keepdims=True), 3, -1)
-            expected = np.repeat(expected.mean(-1, keepdims=True), 3, -1)
+            grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
+            frame, expected = grey(frame), grey(expected)
+            variants = tuple(grey(v) for v in variants)
         on = np.isfinite(p).all(-1)
+        gain = self._local_light(frame, expected, on)
+        sharp = expected * gain
         # The frame must leave the envelope of the marker's values within a few pixels to
-        # count as covered: a misregistered marker stays inside it, an occluder does not.
+        # count as covered: a misregistered marker stays inside it, an occluder does not;
+        # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
-        lo, hi = cv2.erode(expected, k), cv2.dilate(expected, k)
-        off = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
-        luma = expected.mean(-1)
+        off = None
+        for e in (sharp, *(cv2.GaussianBlur(sharp, (0, 0), s) for s in cfg.blurs), *(v * gain for v in variants)):
+            lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
+            d = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
+            off = d if off is None else np.minimum(off, d)
+        luma = sharp.mean(-1)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
         tol = cfg.noise + cfg.edge * contrast
+        # a highlight's white is judged against the noise alone: the print's contrast
+        # excuses misregistration, not colour
+        off = np.minimum(off, highlight_misfit(frame, sharp) * (tol / cfg.noise))
+        if confidence is not None:
+            tol = tol * (2.0 - np.clip(np.nan_to_num(confidence) / cfg.unsure, 0, 1))
         score = off / tol
         cells = np.floor(np.nan_to_num(p, nan=0.0) / cfg.cell).astype(np.int64)
         cy = np.clip(cells[..., 1], 0, self.grid[0] - 1)
@@ -134,7 +217,9 @@ class OcclusionMatte:
         small = np.zeros(n, bool)
         small[1:] = stats[1:, cv2.CC_STAT_AREA] < cfg.min_area
         core[small[lab]] = 0
-        core = self._drop_misfits(core, frame, expected, tol)
+        core = self._drop_misfits(core, frame, sharp, tol)
+        if not self.still:
+            core = self._entered(core, on, was)
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)

@@ -279,7 +279,7 @@ def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Seque
     out, view, states = image, image if debug else None, []
     for marker, ad in zip(markers, ads):
         s = MarkerTracker(matcher, marker, 1.0).update(image)
-        occ = OcclusionMatte(marker.shape[:2], grey=is_grey(marker)) if occlusion else None
+        occ = OcclusionMatte(marker.shape[:2], grey=is_grey(marker), still=True) if occlusion else None
         out = composite(out, fit_ad(ad, *marker.shape[:2], fit), s, planar, marker=marker,
                         relight=relight, occlusion=occ, grain=grain)
         if debug:

@@ -54,9 +54,10 @@ def test_the_matte_keeps_occluders_and_drops_local_misregistration():
                  tuple(float(v) for v in rng.integers(0, 255, 3)), 3)
     frame = marker.copy()
     frame[40:90, 20:80] = np.roll(marker, (4, -3), (0, 1))[40:90, 20:80]   # a patch off by 5 px
-    frame[60:120, 120:180] = (205, 150, 120)                              # a hand over the poster
+    frame[60:160, 120:180] = (205, 150, 120)             # a hand over the poster, from its lower edge
     p = np.stack(np.meshgrid(np.arange(200), np.arange(160)), -1).astype(np.float32)
-    run = lambda cfg: OcclusionMatte((160, 200), cfg)((0, 0, 200, 160), frame, marker, p)
+    # one photo (no entry test: in a video the misfit's blobs, inside the outline, would go anyway)
+    run = lambda cfg: OcclusionMatte((160, 200), cfg, still=True)((0, 0, 200, 160), frame, marker, p)
     matte, naive = run(OcclusionConfig()), run(OcclusionConfig(shift=0))
     assert matte[70:110, 130:170].mean() > 0.9 and naive[70:110, 130:170].mean() > 0.9
     assert naive[45:85, 25:75].mean() > 0.1        # without the shift test the misfit shows
