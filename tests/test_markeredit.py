@@ -100,6 +100,28 @@ def test_track_bad_inputs(clip, tmp_path):
     assert not (tmp_path / "t.json").exists()
 
 
+def packets(path, stream: str) -> tuple[list[str], float]:
+    """The packets of a file's first ``stream`` ("a" or "v") as ffmpeg copies them: one line
+    each with its timestamps, size and MD5; and the first one's time in seconds."""
+    from fractions import Fraction
+
+    r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(path), "-map", f"0:{stream}:0",
+                        "-c", "copy", "-f", "framemd5", "-"], capture_output=True, text=True, check=True)
+    lines = [l for l in r.stdout.splitlines() if not l.startswith("#software")]
+    tb = Fraction(next(l for l in lines if l.startswith("#tb")).split(":")[1].strip())
+    rows = [l for l in lines if not l.startswith("#")]
+    return lines, float(int(rows[0].split(",")[2]) * tb)
+
+
+def assert_same_audio_in_sync(src, dst):
+    """The audio is the input's bit for bit, packet by packet at the same times, and it
+    starts where it did relative to the video."""
+    (a_in, t_in), (a_out, t_out) = packets(src, "a"), packets(dst, "a")
+    assert len(a_out) == len(a_in) and a_out == a_in
+    v_in, v_out = packets(src, "v")[1], packets(dst, "v")[1]
+    assert abs((t_out - v_out) - (t_in - v_in)) < 1e-3, (t_in, v_in, t_out, v_out)
+
+
 def test_insert_ad_keeps_the_video_and_lands_where_the_truth_says(clip, tmp_path):
     from markeredit.video import probe, read_frames
     from nm_core.images import load_image
@@ -111,7 +133,7 @@ def test_insert_ad_keeps_the_video_and_lands_where_the_truth_says(clip, tmp_path
     assert r.returncode == 0, r.stderr
     src, dst = probe(clip / "clip.mp4"), probe(out)
     assert (dst.width, dst.height, dst.frames, dst.rate) == (src.width, src.height, src.frames, src.rate)
-    assert dst.audio
+    assert_same_audio_in_sync(clip / "clip.mp4", out)
     ad = load_image(clip / "ad.png")
     for t, frame in enumerate(read_frames(out)):
         twin = render(ad, BG, t)
@@ -138,6 +160,7 @@ def test_propagate_carries_a_mark_to_the_right_place(clip, tmp_path):
                 "--keyframe", key, "-o", out, "--quiet")
     assert r.returncode == 0, r.stderr
     assert probe(out).frames == 12
+    assert_same_audio_in_sync(clip / "clip.mp4", out)
     for t, frame in enumerate(read_frames(out)):
         x, y = np.round(marker_corners_point(shifted(t), 150, 100)).astype(int)
         patch = frame[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3).mean(0)
