@@ -19,7 +19,10 @@ def _region(text: str) -> tuple[int, int, int, int]:
     try:
         x, y, w, h = (int(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"region must be x,y,w,h in pixels, not {text!r}")
+        raise argparse.ArgumentTypeError(f"region must be x,y,w,h in pixels, not {text!r}") from None
+    if x < 0 or y < 0 or w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"region must be x,y,w,h with x, y >= 0 and a width and "
+                                         f"height of 1 or more, not {text!r}")
     return x, y, w, h
 
 

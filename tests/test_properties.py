@@ -72,8 +72,15 @@ def test_rectify_is_sampling_along_the_homography(H):
     img = np.clip(cv2.GaussianBlur(noise, (0, 0), 2) * 4 - 384, 0, 255).astype(np.uint8)  # smooth
     r = rectify(img, H, (40, 60))
     ref = sample(img, homography_map(H, 40, 60))
-    if np.sqrt(abs(np.linalg.det(H[:2, :2]))) <= 1.0:   # no prefilter when it does not shrink
-        assert np.abs(r.astype(int) - ref).max() <= 2   # warpPerspective rounds to 1/32 px
+    err = np.abs(r.astype(int) - ref)
+    # where the grid is no coarser than the image there is no prefilter, and warpPerspective
+    # rounds to 1/32 px; where it is (at most 1.3x here), the prefilter of a smooth image
+    # moves values little, and never the mean
+    assert err.max() <= 12 and err.mean() <= 1.5, (err.max(), err.mean())
+    assert abs(float(r.mean()) - float(ref.mean())) <= 1.0
+    J = np.linalg.det(H[:2, :2] - np.outer(H[:2, 2], H[2, :2]))   # a first-order area ratio
+    if J <= 0.9:
+        assert err.max() <= 2, err.max()
 
 
 @FAST
@@ -102,12 +109,37 @@ def test_psnr_and_ssim_of_an_image_with_itself(seed):
     assert masked_psnr(a, a, mask) == float("inf")
     assert masked_ssim(a, a, mask) == pytest.approx(1.0)
     b = np.clip(a.astype(int) + rng.integers(-20, 21, a.shape), 0, 255).astype(np.uint8)
-    assert masked_ssim(a, b, mask) <= 1.0 + 1e-9 and masked_psnr(a, b, mask) > 0
+    assert masked_ssim(a, b, mask) < 1.0
+    # PSNR is 10 log10(255^2 / MSE) over the masked pixels
+    mse = float(((a.astype(float) - b)[mask] ** 2).mean())
+    assert masked_psnr(a, b, mask) == pytest.approx(10 * np.log10(255 ** 2 / mse), rel=1e-9)
+    # and more noise scores lower, on both
+    c = np.clip(a.astype(int) + rng.integers(-60, 61, a.shape), 0, 255).astype(np.uint8)
+    assert masked_psnr(a, c, mask) < masked_psnr(a, b, mask)
+    assert masked_ssim(a, c, mask) < masked_ssim(a, b, mask)
 
 
 @FAST
-@given(st.text(max_size=20))
-def test_region_parser_accepts_only_four_integers(text):
+@given(st.integers(0, 10**6), st.integers(0, 10**6), st.integers(1, 10**6), st.integers(1, 10**6),
+       st.sampled_from([",", ", ", " ,"]))
+def test_a_region_round_trips(x, y, w, h, sep):
+    from markeredit.cli import _region
+
+    assert _region(sep.join(map(str, (x, y, w, h)))) == (x, y, w, h)
+
+
+@pytest.mark.parametrize("text", ["", "1,2,3", "1,2,3,4,5", "a,b,c,d", "1.5,2,3,4", "1;2;3;4",
+                                  "1,2,0,4", "1,2,3,-4", "-1,2,3,4", "1,,3,4"])
+def test_a_bad_region_is_refused(text):
+    from markeredit.cli import _region
+
+    with pytest.raises(argparse.ArgumentTypeError, match="x,y,w,h"):
+        _region(text)
+
+
+@FAST
+@given(st.text(alphabet="0123456789,-+ .x", max_size=20))
+def test_the_region_parser_returns_a_region_or_a_usage_error(text):
     from markeredit.cli import _region
 
     try:
@@ -115,7 +147,8 @@ def test_region_parser_accepts_only_four_integers(text):
     except argparse.ArgumentTypeError as e:
         assert "x,y,w,h" in str(e)
     else:
-        assert got == tuple(int(v) for v in text.split(","))
+        assert len(got) == 4 and all(type(v) is int for v in got)
+        assert got[0] >= 0 and got[1] >= 0 and got[2] >= 1 and got[3] >= 1
 
 
 ARGS = st.lists(st.sampled_from(["track", "insert-ad", "propagate", "a.mp4", "--marker", "m.png", "--ad",
@@ -189,11 +222,21 @@ def test_video_decoder_fuzz(tmp_path_factory, tiny_video, seed):
     from markeredit.video import VideoError, probe, read_frames
 
     p = tmp_path_factory.mktemp("fuzzv") / "f.mp4"
-    p.write_bytes(_fuzz(tiny_video, seed))
+    if seed % 2:   # anywhere: mostly an unreadable file
+        p.write_bytes(_fuzz(tiny_video, seed))
+    else:          # a few bytes of the coded frames: mostly decodable, with damaged pictures
+        rng, b = np.random.default_rng(seed), bytearray(tiny_video)
+        start, end = tiny_video.find(b"mdat") + 4, tiny_video.find(b"moov")
+        end = end if end > start else len(b)
+        for _ in range(int(rng.integers(1, 6))):
+            b[int(rng.integers(start, end))] = int(rng.integers(0, 256))
+        p.write_bytes(bytes(b))
     try:
         info = probe(p)
         frames = list(read_frames(p))
     except VideoError as e:
         assert str(p) in str(e)
     else:
-        assert info.frames >= 0 and all(f.shape == (info.height, info.width, 3) for f in frames)
+        # probe refuses a file without frames; what it counts is what is decoded
+        assert 1 <= info.frames <= 5 and len(frames) == info.frames, (info.frames, len(frames))
+        assert all(f.shape == (info.height, info.width, 3) and f.dtype == np.uint8 for f in frames)
