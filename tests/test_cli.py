@@ -44,10 +44,15 @@ def test_match_writes_arrays_and_a_picture(tiny_set, tmp_path):
     out, viz = tmp_path / "m.npz", tmp_path / "m.png"
     r = run_cli("nm_core", "match", p / "marker.png", p / "image.png", "-o", out, "--viz", viz,
                 "--method", "sift-h")
-    assert r.returncode in (0, 3), r.stderr
+    assert r.returncode == 0, r.stderr
     z = np.load(out)
     assert z["map"].shape == (240, 320, 2) and z["confidence"].shape == (240, 320)
-    assert z["homography"].shape == (3, 3)
+    assert z["homography"].shape == (3, 3) and np.isfinite(z["homography"]).all()
+    # the arrays are the match: on the valid pixels most land within 3 px of the truth
+    from nm_core.metrics import endpoint_error, pck
+
+    truth, valid = np.load(p / "map.npy"), cv2.imread(str(p / "valid.png"), 0) > 127
+    assert pck(endpoint_error(z["map"], truth), valid, 3) > 0.8
     assert cv2.imread(str(viz)).shape == (240, 640, 3)
     again = run_cli("nm_core", "match", p / "marker.png", p / "image.png", "-o", out)
     assert_clean_error(again, "exists")

@@ -66,7 +66,7 @@ def test_a_zero_frame_video_is_a_clean_error(clip, tmp_path):  # noqa: F811
     _ffmpeg("-i", clip / "clip.mp4", "-an", "-c:v", "copy", "-frames:v", "0", tmp_path / "zero.mp4")
     r = _cli("insert-ad", tmp_path / "zero.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
              "-o", tmp_path / "o.mp4")
-    _clean_error(r, "zero.mp4")
+    _clean_error(r, str(tmp_path / "zero.mp4"), "no frames")
     assert not (tmp_path / "o.mp4").exists()
 
 
@@ -92,7 +92,11 @@ def test_odd_and_one_pixel_tall_videos_keep_their_size(clip, tmp_path, size):  #
             tmp_path / "odd.mp4")
     r = _cli("insert-ad", tmp_path / "odd.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
              "-o", tmp_path / "o.mp4")
-    assert r.returncode in (0, 3), r.stderr            # 3: a 1-px strip shows no marker (warned)
+    if h == 1:   # a 1-px strip shows no marker: exit 3, with the warning naming it
+        assert r.returncode == 3, r.stderr
+        assert r.stderr.strip() == f"markeredit: warning: the marker {clip / 'marker.png'} was not found in {tmp_path / 'odd.mp4'}"
+    else:
+        assert r.returncode == 0, r.stderr
     info = probe(tmp_path / "o.mp4")
     assert (info.width, info.height, info.frames) == (w, h, 12)
 
@@ -107,10 +111,15 @@ def test_rotation_metadata_is_applied_as_players_do(clip, tmp_path):  # noqa: F8
     frames = list(read_frames(tmp_path / "phone.mp4"))
     assert (info.width, info.height) == (240, 320) and frames[0].shape == (320, 240, 3)
     r = _cli("track", tmp_path / "phone.mp4", "--marker", clip / "marker.png", "-o", tmp_path / "t.json")
-    assert r.returncode in (0, 3), r.stderr
+    assert r.returncode == 0, r.stderr
+    # upright frames: the marker is found in every one, at its place in the upright picture
+    import json
+
+    track = json.loads((tmp_path / "t.json").read_text())
+    assert track["size"] == [240, 320] and all(f["visible"] for f in track["tracks"][0]["frames"])
     r = _cli("insert-ad", tmp_path / "phone.mp4", "--marker", clip / "marker.png", "--ad", clip / "ad.png",
              "-o", tmp_path / "o.mp4")
-    assert r.returncode in (0, 3), r.stderr
+    assert r.returncode == 0, r.stderr
     out = probe(tmp_path / "o.mp4")
     assert (out.width, out.height, out.frames) == (240, 320, 12)
 
@@ -125,7 +134,10 @@ def test_paths_with_spaces_and_non_ascii(clip, tmp_path):  # noqa: F811
     r = _cli("insert-ad", d / "clip 1 ☃.mp4", "--marker", d / "affiche é.png", "--ad", clip / "ad.png",
              "-o", d / "sortie ü.mp4")
     assert r.returncode == 0, r.stderr
-    assert (d / "sortie ü.mp4").stat().st_size > 0
+    from markeredit.video import probe
+
+    assert probe(d / "sortie ü.mp4").frames == 12
+    assert sorted(p.name for p in d.iterdir()) == ["affiche é.png", "clip 1 ☃.mp4", "sortie ü.mp4"]
 
 
 def test_a_marker_larger_than_the_frame_and_an_unknown_method(clip, tmp_path):  # noqa: F811
@@ -144,20 +156,18 @@ def test_a_marker_larger_than_the_frame_and_an_unknown_method(clip, tmp_path):  
 
 
 def test_output_in_a_missing_or_read_only_folder(clip, tmp_path):  # noqa: F811
-    import os
-
     r = _cli("track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", tmp_path / "nope" / "t.json")
-    _clean_error(r, "nope")
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
+    _clean_error(r, f"folder {tmp_path / 'nope'} does not exist")
+    from test_faults import _unwritable
+
+    ro = _unwritable(tmp_path)    # root writes through permission bits: then sysfs
     try:
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as a user that can write anywhere (root)")
         r = _cli("track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", ro / "t.json")
-        _clean_error(r, "ro")
+        _clean_error(r, f"{ro}: folder is not writable")
+        assert ".part" not in r.stderr
     finally:
-        ro.chmod(0o755)
+        if ro.is_relative_to(tmp_path):
+            ro.chmod(0o755)
 
 
 @pytest.mark.slow
