@@ -99,6 +99,15 @@ def test_two_process_ddp_training_on_cpu(tmp_path):
     assert [x["step"] for x in log] == list(range(1, TRAIN_PRESETS["tiny"].steps + 1))
     assert all(np.isfinite(x["loss"]) for x in log)
     load_model(tmp_path / "ddp" / "last.pt")
+    # the two ranks train what one process trains on the whole batch: the same path, up to
+    # how the per-rank losses are averaged (a run whose ranks never share gradients ends
+    # about half as far from it as from the start)
+    cfg = TRAIN_PRESETS["tiny"]
+    train(cfg, tmp_path / "single", quiet=True)
+    a = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "single" / "last.pt", weights_only=True)["model"]
+    apart, moved = _distance(a, b), _distance(b, _initial_weights(cfg))
+    assert apart < 0.15 * moved, (apart, moved)
 
 
 def test_a_nan_loss_stops_training_with_its_step(tmp_path, monkeypatch):
