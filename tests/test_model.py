@@ -181,3 +181,20 @@ def test_step_kinds_take_their_shares_and_tiny_runs_all_three():
     # without either share every step is a plain FlyingMarkers step, as before
     plain = dataclasses.replace(cfg, p_sed=0.0, p_fine=0.0)
     assert {step_kind(plain, s) for s in range(100)} == {"flying"}
+
+
+def test_training_lowers_the_validation_error_from_its_start(tmp_path):
+    """Forty steps of the tiny model: the refinement's PCK-3 on the fixed validation set
+    grows several times over the untrained network's, and past the start it refines."""
+    from nm_core.train import validate, validation_set
+
+    cfg = dataclasses.replace(TRAIN_PRESETS["tiny"], steps=40, val_every=40, p_sed=0.0, p_fine=0.0, lr=2e-3)
+    val = validation_set(cfg)
+    torch.manual_seed(cfg.seed)
+    before = validate(MarkerNet(cfg.model), val)
+    train(cfg, tmp_path / "run", quiet=True)
+    after = validate(load_model(tmp_path / "run" / "last.pt")[0], val)
+    assert after["pck3"] > 3 * before["pck3"], (before, after)
+    assert after["pck3"] > after["pck3_start"], after
+    log = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["pck3"] == pytest.approx(after["pck3"])
