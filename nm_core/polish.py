@@ -10,7 +10,9 @@ texture and by how well it explains the image (flow is only trustworthy where th
 and not under an occluder): a penalised spline plus the local average of what it leaves, so a
 bend carries on into untextured parts. It is composed with the map. In a video the last
 frame's polished map is a second start. The polish is kept only where it aligns the fine detail
-clearly better, so an exact homography on a flat poster is not traded for flow noise.
+clearly better, so an exact homography on a flat poster is not traded for flow noise. Where
+the keypoints find nothing at all (dim light, heavy noise) the last frame's map is carried
+forward by the same flow, if the marker's detail is still there along it.
 """
 from __future__ import annotations
 
@@ -331,6 +333,26 @@ def is_homography_map(m: np.ndarray, H: np.ndarray | None = None, tol: float = 0
     return bool(np.nanmax(d, initial=0.0) < tol)
 
 
+CARRY_MIN_SHOWN = 0.25   # share of the marker the last frame's map must keep in the image to carry it
+CARRY_MIN_NCC = 0.5      # band-passed correlation of marker and image that says the marker is there
+CARRY_CHECK = 0.8        # below this, an answer is doubtful: the carried map is tried beside it
+
+
+def band_correlation(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray) -> float:
+    """Normalised correlation of the marker's mid-frequency detail with the image's pulled
+    back along ``m`` ``(Hm, Wm, 2)``, over ``valid`` ``(Hm, Wm)``: near 0 where the marker is
+    not there, and unaffected by the light's level (a band-pass, then a correlation). The
+    band starts above the finest scale, where a dim frame holds mostly sensor noise."""
+    def band(img: np.ndarray) -> np.ndarray:
+        g = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        return cv2.GaussianBlur(g, (0, 0), 1.2) - cv2.GaussianBlur(g, (0, 0), 5.0)
+
+    a, b = band(marker)[valid], band(sample(image, m))[valid]
+    a, b = a - a.mean(), b - b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
 class PolishedMatcher:
     """Any matcher followed by the dense polish (method names ``"<base>+flow"``)."""
 
@@ -342,11 +364,27 @@ class PolishedMatcher:
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         """As every matcher; ``init`` ``(Hm, Wm, 2)``: the last frame's map, handed to the base
-        matcher where it takes one, and a second start for the polish."""
+        matcher where it takes one, a second start for the polish, and carried forward by the
+        flow where the base's answer is missing or doubtful (see ``carried``)."""
         c = self.base.match(marker, image, init=init) if init is not None and self.base_init \
             else self.base.match(marker, image)
-        if c.homography is None:
+        if c.homography is not None:
+            c = self._polished(marker, image, c, init)
+        if init is None:
             return c
+        # In a video, keypoints in a dim, noisy frame can fit a plausible wrong homography
+        # as easily as none: the answer must show the marker's detail, or the last frame's
+        # map carried by flow does if it shows it better.
+        score = -1.0
+        if c.homography is not None:
+            score = band_correlation(marker, image, c.map, (c.confidence >= 0.5) & inside(c.map, *image.shape[:2]))
+            if score >= CARRY_CHECK:
+                return c
+        carried, carried_score = self.carried(marker, image, init)
+        return carried if carried_score > max(score, CARRY_MIN_NCC) else c
+
+    def _polished(self, marker: np.ndarray, image: np.ndarray, c: Correspondence,
+                  init: np.ndarray | None) -> Correspondence:
         valid = (c.confidence >= 0.5) & np.isfinite(c.map).all(-1)
         m0 = np.nan_to_num(c.map, nan=-1e4)
         # the last frame's map is a second start only where that frame needed the polish (a
@@ -360,3 +398,20 @@ class PolishedMatcher:
         # to sparse matches wobbles from frame to frame, and smoothing over time follows it
         H = fit_homography(m, c.confidence, robust=False)
         return Correspondence(m, c.confidence, H if H is not None else c.homography)
+
+    def carried(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray) -> tuple[Correspondence, float]:
+        """The last frame's map ``init`` ``(Hm, Wm, 2)`` polished by flow on light-normalised
+        detail (no keypoints needed: dim light, heavy noise, blur), and its
+        ``band_correlation``; a failed correspondence and -1 where too little of it is left
+        in the image."""
+        hm, wm = marker.shape[:2]
+        valid = np.isfinite(init).all(-1) & inside(init, *image.shape[:2])
+        if valid.mean() < CARRY_MIN_SHOWN:
+            return Correspondence.failed(hm, wm), -1.0
+        m = polish_map(marker, image, np.nan_to_num(init, nan=-1e4).astype(np.float32), valid, self.config)
+        shown = inside(m, *image.shape[:2])
+        H = fit_homography(m, shown.astype(np.float32), robust=False)
+        if shown.mean() < CARRY_MIN_SHOWN or H is None:
+            return Correspondence.failed(hm, wm), -1.0
+        m = np.where(np.isfinite(init), m, np.nan).astype(np.float32)
+        return Correspondence(m, shown.astype(np.float32), H), band_correlation(marker, image, m, shown)
