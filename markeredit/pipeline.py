@@ -21,6 +21,7 @@ from .occlusion import OcclusionMatte, is_grey
 from .track import FrameTrack, marker_corners
 from .tracker import MarkerTracker, TrackerConfig, TrackState, track_many
 from .video import VideoError, atomic_video, probe, read_frames
+from nm_core.outputs import output_group
 
 
 class DiskArray:
@@ -149,12 +150,15 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher,
 
     from nm_core.outputs import atomic_output
 
+    if stride < 1:
+        raise ValueError(f"the maps' stride must be at least 1, not {stride}")
     info = probe(video)
     names = list(names or [f"marker {k}" for k in range(len(markers))])
     grids = [(-(-m.shape[0] // stride), -(-m.shape[1] // stride)) for m in markers]
     ins = (video, *inputs)
     tracks: list[list[FrameTrack]] = [[] for _ in markers]
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
+        stack.enter_context(output_group())     # all the files land together, or none
         dbg = stack.enter_context(_debug_writer(debug, info, ins, overwrite, crf))
         stores = []
         if maps:
@@ -194,12 +198,22 @@ def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher, 
                      inputs: tuple = (), debug: str | os.PathLike | None = None) -> RunSummary:
     """track on one photo: the same files as ``save_track``, with one frame (the debug view a
     picture)."""
-    from nm_core.images import save_image
-    from nm_core.outputs import atomic_output
-
+    if stride < 1:
+        raise ValueError(f"the maps' stride must be at least 1, not {stride}")
     names = list(names or [f"marker {k}" for k in range(len(markers))])
     states = [MarkerTracker(matcher, m, 1.0).update(image) for m in markers]
     tracks = [[_record(s, 1.0, m.shape[:2])] for s, m in zip(states, markers)]
+    with output_group():     # all the files land together, or none
+        _write_track_image(image, markers, states, tracks, output, meta, names, csv, maps, stride,
+                           overwrite, inputs, debug)
+    return RunSummary(1, [int(s.visible) for s in states])
+
+
+def _write_track_image(image, markers, states, tracks, output, meta, names, csv, maps, stride,
+                       overwrite, inputs, debug) -> None:
+    from nm_core.images import save_image
+    from nm_core.outputs import atomic_output
+
     sizes = _write_tracks(output, csv, meta, names, markers, tracks, inputs, overwrite)
     if maps:
         arrays = {"stride": np.array(stride)}
@@ -215,7 +229,6 @@ def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher, 
             view = debug_frame(view, s, m.shape[:2], row=k)
         with atomic_output(debug, inputs=inputs, overwrite=overwrite) as t:
             save_image(t, view)
-    return RunSummary(1, [int(s.visible) for s in states])
 
 
 def _debug_writer(debug, info, inputs, overwrite, crf):
@@ -248,7 +261,7 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
     seen, n = [0] * len(markers), 0
     last: list[TrackState | None] = [None] * len(markers)
     ins = (video, *inputs)
-    with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as w, \
+    with output_group(), atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as w, \
             _debug_writer(debug, info, ins, overwrite, crf) as dbg:
         frames = tqdm(read_frames(video), total=info.frames, desc="insert-ad", unit="frame", disable=not progress)
         for frame, states in track_many(((f, f) for f in frames), trackers, config):
@@ -416,7 +429,7 @@ def propagate(video: str | os.PathLike, edits: Sequence[tuple[np.ndarray, np.nda
         seen, n = [0] * K, 0
         last: list[TrackState | None] = [None] * K
         ins = (video, *inputs)
-        with atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as wr, \
+        with output_group(), atomic_video(output, info, inputs=ins, overwrite=overwrite, crf=crf) as wr, \
                 _debug_writer(debug, info, ins, overwrite, crf) as dbg:
             frames = enumerate(read_frames(video))
 
