@@ -244,12 +244,17 @@ def atomic_video(path: str | os.PathLike, like: VideoInfo, *, inputs: tuple = ()
 
     check_video_output(path)
     with atomic_output(path, inputs=inputs, overwrite=overwrite) as tmp:
-        w = VideoWriter(tmp, like.width, like.height, like.rate,
-                        audio_from=like.path if like.audio else None, crf=crf, name=path)
+        w = None
         try:
+            # an interrupt lands once the encoder is ours to stop: an encoder left running
+            # would write the file again after its removal
+            with held_signals():
+                w = VideoWriter(tmp, like.width, like.height, like.rate,
+                                audio_from=like.path if like.audio else None, crf=crf, name=path)
             yield w
         except BaseException:
-            w.close(abort=True)
+            if w is not None:
+                w.close(abort=True)
             raise
         w.close()
         # ffmpeg does not always report a failed write (a full disk): check what landed.
