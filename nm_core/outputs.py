@@ -198,6 +198,7 @@ def atomic_folder(path: str | os.PathLike, *, overwrite: bool = False) -> Iterat
         raise OutputError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
     if not out.parent.resolve().is_dir():
         raise OutputError(f"{out}: folder {out.parent} does not exist")
+    check_writable(out.parent, out.name)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
     try:
         yield tmp

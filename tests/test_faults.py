@@ -249,6 +249,9 @@ def test_an_unwritable_output_folder_is_named_before_work(clip, tmp_path):  # no
             "--csv", ro / "t.csv")
     one_line(r, 1, f"{ro}: folder is not writable")
     nothing_in(ok)
+    # a folder output too (synth, convert-oxford)
+    r = cli("nm_core", "synth", "-o", ro / "fm", "--n", 1, "--size", "64x48")
+    one_line(r, 1, f"{ro}: folder is not writable", "fm")
 
 
 def _fake_ffmpeg(tmp_path: Path) -> dict:
