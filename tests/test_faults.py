@@ -256,13 +256,17 @@ def test_an_unwritable_output_folder_is_named_before_work(clip, tmp_path):  # no
 
 def _fake_ffmpeg(tmp_path: Path) -> dict:
     """An ffmpeg that fails, as a full disk or a broken encoder would, when it encodes to a
-    file whose name holds FAIL; every other call is the real one."""
+    file whose name holds FAIL (after two frames) or LATEFAIL (at the end, once every frame
+    is in); every other call is the real one."""
     import imageio_ffmpeg
 
     script = tmp_path / "ffmpeg"
     script.write_text(f"""#!/bin/sh
 for a in "$@"; do last="$a"; done
 case "$last" in
+  *LATEFAIL*) cat > /dev/null
+          echo "Error writing trailer: No space left on device (simulated)" >&2
+          exit 1;;
   *FAIL*) head -c 500000 > /dev/null
           echo "[libx264 @ 0x5555] frame I:1 Avg QP:20" >&2
           echo "Error writing trailer: No space left on device (simulated)" >&2
@@ -291,10 +295,11 @@ def test_all_outputs_land_or_none(clip, out):  # noqa: F811
             "--ad", clip / "ad.png", "-o", out / "a.mp4", "--debug", out / "FAIL debug.mp4", env=env)
     one_line(r, 1, "FAIL debug.mp4")
     nothing_in(out)
-    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", out / "t.json",
-            "--csv", out / "t.csv", "--maps", out / "m.npz", "--debug", out / "FAIL.mp4", env=env)
-    one_line(r, 1, "FAIL.mp4")
-    nothing_in(out)
+    for when in ("FAIL", "LATEFAIL"):    # midway, and after the track files are written
+        r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", "-o", out / "t.json",
+                "--csv", out / "t.csv", "--maps", out / "m.npz", "--debug", out / f"{when}.mp4", env=env)
+        one_line(r, 1, f"{when}.mp4", "No space left on device (simulated)")
+        nothing_in(out)
     r = cli("markeredit", "insert-ad", clip / "clip.mp4", "--marker", clip / "marker.png",
             "--ad", clip / "ad.png", "-o", out / "a.mp4")
     assert r.returncode == 0, r.stderr
