@@ -4,8 +4,9 @@ Where the frame disagrees with the marker as it should look there (the printed m
 warped and relit by the frame's own light), something covers it. What a real camera does to
 an uncovered surface must not count:
 
-- light: the compositor's smooth light is refined over a few pixels (shading across a bend)
-  and white added to every channel alike is a highlight, not an occluder;
+- light: beyond the compositor's smooth light and tone curve, white added to every channel
+  alike is a highlight, not an occluder (a finer shading model would also explain away a
+  dark hand as a shadow);
 - blur: the frame is compared with the marker under each blur it may show (defocus, and the
   motion blur along the marker's motion), and the closest counts;
 - misregistration: blobs that one small shift of the marker explains are dropped;
@@ -41,10 +42,9 @@ class OcclusionConfig:
     shift: int = 4          # a blob that the marker shifted by up to this many pixels explains ...
     explained: float = 0.7  # ... over this share of it is misregistration, not an occluder
     blurs: tuple[float, ...] = (1.0, 2.0)   # defocus (Gaussian sigmas, frame px) the frame may show
-    local: float = 0.02     # local light: gain fitted over this share of the ROI's diagonal ...
-    local_range: float = 1.6  # ... within this factor either way of the global light
     rim: int = 6            # frame pixels inside the outline (or the frame's edge) an occluder enters by
     persist: float = 0.1    # share of a blob over last frame's matte that makes it the same occluder
+    join: int = 8           # frame pixels between a blob and a kept one that make it part of it
     unsure: float = 0.4     # track confidence below which the tolerance doubles (linearly from 1)
 
 
@@ -54,7 +54,6 @@ def channel_max(a: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
 
 
-PLAIN = 3.0         # times the noise tolerance: plainly not the marker, left out of the local light
 SATURATED = 250.0   # a channel this bright may be clipped by the sensor
 
 
@@ -134,27 +133,12 @@ class OcclusionMatte:
                 core[lab == k] = 0
         return core
 
-    def _local_light(self, frame: np.ndarray, expected: np.ndarray, on: np.ndarray) -> np.ndarray:
-        """The frame's light on the marker at a finer scale than the compositor's: the gain
-        ``(h, w, 1)`` that takes ``expected`` to ``frame`` over a few pixels, fitted on what
-        is plainly the marker and bounded around 1 (the shading and highlights a bent,
-        glossy surface shows across a few of its pixels)."""
-        cfg = self.cfg
-        w = (on & (channel_max(np.abs(frame - expected)) < PLAIN * cfg.noise)).astype(np.float32)
-        sigma = max(3.0, cfg.local * float(np.hypot(*on.shape)))
-        # one gain for all channels: shading dims a print, it does not recolour it
-        num = cv2.GaussianBlur(frame.sum(-1) * w, (0, 0), sigma)[..., None]
-        den = cv2.GaussianBlur(expected.sum(-1) * w, (0, 0), sigma)[..., None]
-        support = cv2.GaussianBlur(w, (0, 0), sigma)[..., None]
-        gain = np.clip((num + 1.0) / (den + 1.0), 1.0 / cfg.local_range, cfg.local_range)
-        # 1 where there is little to fit on (inside a large occluder)
-        return 1.0 + (gain - 1.0) * np.clip(support / 0.2, 0.0, 1.0)
-
     def _entered(self, core: np.ndarray, on: np.ndarray, was: np.ndarray) -> np.ndarray:
         """Keep the blobs of ``core`` ``(h, w)`` uint8 that a real occluder makes: those that
         reach the marker's outline (or the frame's edge, where the marker runs off it), which
         is where anything in front of it comes in from, and those over the last frame's matte
-        (one that came in earlier, moved on). What appears in the middle of an uncovered
+        (one that came in earlier, moved on), and those next to a kept one (the same
+        occluder, cut in two where it crosses print of its own colour). What appears in the middle of an uncovered
         surface and blinks out again is what the camera does to it: blur, glare, a fold."""
         if not core.any():
             return core
@@ -167,6 +151,15 @@ class OcclusionMatte:
         over = np.bincount(lab[was], minlength=n)
         keep = touches | (over >= self.cfg.persist * stats[:, cv2.CC_STAT_AREA])
         keep[0] = False
+        # a piece of the same occluder, cut off where it crosses print of its own colour
+        near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * self.cfg.join + 1, 2 * self.cfg.join + 1))
+        for _ in range(n):
+            reach = cv2.dilate(keep[lab].astype(np.uint8), near).astype(bool)
+            grown = keep | (np.bincount(lab[reach], minlength=n) > 0)
+            grown[0] = False
+            if (grown == keep).all():
+                break
+            keep = grown
         return keep[lab].astype(np.uint8)
 
     def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
@@ -183,14 +176,13 @@ class OcclusionMatte:
             frame, expected = grey(frame), grey(expected)
             variants = tuple(grey(v) for v in variants)
         on = np.isfinite(p).all(-1)
-        gain = self._local_light(frame, expected, on)
-        sharp = expected * gain
+        sharp = expected
         # The frame must leave the envelope of the marker's values within a few pixels to
         # count as covered: a misregistered marker stays inside it, an occluder does not;
         # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
         off = None
-        for e in (sharp, *(cv2.GaussianBlur(sharp, (0, 0), s) for s in cfg.blurs), *(v * gain for v in variants)):
+        for e in (sharp, *(cv2.GaussianBlur(sharp, (0, 0), s) for s in cfg.blurs), *variants):
             lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
             d = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
             off = d if off is None else np.minimum(off, d)

@@ -3,8 +3,8 @@
 A dense map ``(Hm, Wm, 2)`` (marker pixel -> frame pixel) from flow or a network can fold
 over itself or stretch a few marker pixels across the frame, mostly at a corner the flow
 extrapolated. Drawn as it is, the insert's texture smears out of the surface as a streak
-across the background. Where the map's local area change leaves a band around the
-homography's, or turns over, the map's offset from the homography is filled in from the
+across the background. Where the map stretches or squeezes space far more than the
+homography does there, or turns over, the map's offset from the homography is filled in from the
 sound surroundings (normalised convolution, widening until it reaches), so a bend carries on
 smoothly and the outline stays on the surface.
 """
@@ -15,28 +15,37 @@ import numpy as np
 
 from nm_core.geometry import homography_map, map_jacobian
 
-STRETCH = 4.0      # a map cell whose area differs from the homography's by this factor is broken
-GROW = 3           # marker pixels around a broken cell repaired with it
+STRETCH = 3.0      # a map cell stretched (or squeezed) this many times the homography's is broken
+GROW = 4           # marker pixels around a broken cell repaired with it
 FILL_SIGMAS = (4.0, 12.0, 36.0)   # widening blurs that fill the repaired offsets from the rest
 
 
-def area_ratio(m: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """Local area of the map ``(h, w, 2)`` over the homography's at every marker pixel ``(h, w)``
-    (negative where the map turns over; NaN where either is undefined)."""
-    def det(x: np.ndarray) -> np.ndarray:
-        J = map_jacobian(x)
-        return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return det(m) / det(homography_map(H, *m.shape[:2]))
+def relative_stretch(m: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How the map ``(h, w, 2)`` stretches space relative to the homography ``H`` at every
+    marker pixel: the largest and smallest singular values ``(h, w)`` of ``J_m J_H^-1``, the
+    smallest negative where the map turns over (NaN where either is undefined)."""
+    A = map_jacobian(m).astype(np.float64)
+    B = map_jacobian(homography_map(H, *m.shape[:2])).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        det_b = B[..., 0, 0] * B[..., 1, 1] - B[..., 0, 1] * B[..., 1, 0]
+        inv = np.stack([np.stack([B[..., 1, 1], -B[..., 0, 1]], -1),
+                        np.stack([-B[..., 1, 0], B[..., 0, 0]], -1)], -2) / det_b[..., None, None]
+        R = A @ inv
+        det = R[..., 0, 0] * R[..., 1, 1] - R[..., 0, 1] * R[..., 1, 0]
+        fro = (R ** 2).sum((-2, -1))
+        # singular values of a 2x2 from its Frobenius norm and determinant
+        root = np.sqrt(np.maximum(fro * fro - 4 * det * det, 0.0))
+        big = np.sqrt((fro + root) / 2)
+        small = np.abs(det) / np.maximum(big, 1e-12)
+    return big, np.where(det < 0, -small, small)
 
 
 def broken_cells(m: np.ndarray, H: np.ndarray, stretch: float = STRETCH) -> np.ndarray:
-    """Where the map ``(h, w, 2)`` folds or stretches away from the homography ``H``: ``(h, w)``
-    bool (NaN counts as sound: the map's holes are not drawn anyway)."""
-    r = area_ratio(m, H)
-    finite = np.isfinite(r)
-    return finite & ~((r > 1.0 / stretch) & (r < stretch))
+    """Where the map ``(h, w, 2)`` folds, or stretches or squeezes space far from the
+    homography ``H``: ``(h, w)`` bool (NaN counts as sound: the map's holes are not drawn)."""
+    big, small = relative_stretch(m, H)
+    finite = np.isfinite(big) & np.isfinite(small)
+    return finite & ((big > stretch) | (small < 1.0 / stretch))
 
 
 def untangle(m: np.ndarray, H: np.ndarray, stretch: float = STRETCH) -> np.ndarray:
