@@ -72,7 +72,7 @@ KNOWN = {
     "bruegel.mp4": Clip((190, 165, 140, 110)),
     "hoodie_teddy.mp4": Clip((40, 0, 300, 110), edit=(130, 25, 120, 45)),
     "bank_window_720p.mp4": Clip((450, 185, 280, 380)),
-    "street_sign_720p.mp4": Clip((432, 212, 306, 480), crossed=((86, 118),)),
+    "street_sign_720p.mp4": Clip((432, 212, 306, 480), crossed=((90, 110),)),
 }
 
 

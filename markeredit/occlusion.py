@@ -101,10 +101,12 @@ class OcclusionMatte:
         c = config.cell
         self.grid = (-(-marker_hw[0] // c), -(-marker_hw[1] // c))
         self.prev = np.zeros(self.grid, np.float32)   # last matte, in marker cells
+        self.coming = np.zeros(self.grid, bool)       # last frame's blobs at the outline, in cells
         self.last: tuple[tuple[int, int, int, int], np.ndarray] | None = None  # (roi, matte) for --debug
 
     def reset(self) -> None:
         self.prev[:] = 0
+        self.coming[:] = False
         self.last = None
 
     def _drop_misfits(self, core: np.ndarray, frame: np.ndarray, expected: np.ndarray,
@@ -133,23 +135,30 @@ class OcclusionMatte:
                 core[lab == k] = 0
         return core
 
-    def _entered(self, core: np.ndarray, on: np.ndarray, was: np.ndarray) -> np.ndarray:
-        """Keep the blobs of ``core`` ``(h, w)`` uint8 that a real occluder makes: those that
-        reach the marker's outline (or the frame's edge, where the marker runs off it), which
-        is where anything in front of it comes in from, and those over the last frame's matte
-        (one that came in earlier, moved on), and those next to a kept one (the same
-        occluder, cut in two where it crosses print of its own colour). What appears in the middle of an uncovered
-        surface and blinks out again is what the camera does to it: blur, glare, a fold."""
+    def _entered(self, core: np.ndarray, on: np.ndarray, was: np.ndarray,
+                 seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The blobs of ``core`` ``(h, w)`` uint8 that a real occluder makes, and those that
+        may be one coming in (bool, remembered for the next frame).
+
+        Anything in front of the marker comes in over its outline (or the frame's edge, where
+        the marker runs off it) and stays: a blob at the outline is kept once it was there in
+        the last frame too (``seen``: last frame's blobs at the outline), so a blink of glare
+        or a fold there is not; a blob over the last frame's matte (``was``) is the occluder
+        that came in, moved on; a blob next to a kept one is part of it, cut in two where it
+        crosses print of its own colour. What appears in the middle of an uncovered surface
+        is what the camera does to it: blur, glare, a fold."""
         if not core.any():
-            return core
+            return core, np.zeros(core.shape, bool)
         r = self.cfg.rim
         disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         inner = cv2.erode(on.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
         rim = on & ~inner.astype(bool)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         touches = np.bincount(lab[rim], minlength=n) > 0
+        touches[0] = False
+        again = np.bincount(lab[seen | was], minlength=n) > 0
         over = np.bincount(lab[was], minlength=n)
-        keep = touches | (over >= self.cfg.persist * stats[:, cv2.CC_STAT_AREA])
+        keep = (touches & again) | (over >= self.cfg.persist * stats[:, cv2.CC_STAT_AREA])
         keep[0] = False
         # a piece of the same occluder, cut off where it crosses print of its own colour
         near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * self.cfg.join + 1, 2 * self.cfg.join + 1))
@@ -160,7 +169,7 @@ class OcclusionMatte:
             if (grown == keep).all():
                 break
             keep = grown
-        return keep[lab].astype(np.uint8)
+        return keep[lab].astype(np.uint8), touches[lab]
 
     def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray, confidence: np.ndarray | None = None,
@@ -211,7 +220,7 @@ class OcclusionMatte:
         core[small[lab]] = 0
         core = self._drop_misfits(core, frame, sharp, tol)
         if not self.still:
-            core = self._entered(core, on, was)
+            core, coming = self._entered(core, on, was, on & self.coming[cy, cx])
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)
@@ -226,5 +235,8 @@ class OcclusionMatte:
         prev = self.prev.reshape(-1)
         prev[seen] = tot[seen] / cnt[seen]
         prev[~seen] = 0
+        self.coming[:] = False
+        if not self.still:
+            self.coming.reshape(-1)[np.bincount(idx, weights=coming[on], minlength=size) > 0] = True
         self.last = (roi, m)
         return m

@@ -73,7 +73,7 @@ def test_a_grey_marker_is_judged_by_luma_not_by_colour():
     assert is_grey(grey.astype(np.uint8)) and not is_grey(make_poster(np.random.default_rng(5), 20, 20))
     frame = grey + np.float32([40.0, 0.0, -40.0])          # a coloured print: same luma
     p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
-    run = lambda g: OcclusionMatte((120, 160), grey=g)((0, 0, 160, 120), frame, grey.astype(np.float32), p)
+    run = lambda g: OcclusionMatte((120, 160), grey=g, still=True)((0, 0, 160, 120), frame, grey.astype(np.float32), p)
     assert run(True).mean() < 0.01 and run(False).mean() > 0.5
 
 
