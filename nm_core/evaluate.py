@@ -13,7 +13,7 @@ from tqdm import tqdm
 from .geometry import inside, warp_marker
 from .matchers import Matcher
 from .metrics import endpoint_error, masked_psnr, masked_ssim, pck
-from .pairs import pair_dirs, read_pair
+from .pairs import PairRecord, pair_dirs, read_pair
 
 THRESHOLDS = (1, 3, 5)
 
@@ -114,7 +114,7 @@ def summarize(method: str, scores: list[PairScore]) -> MethodSummary:
         _mean([s.seconds for s in scores]))
 
 
-def _read(d) -> "PairRecord":
+def _read(d) -> PairRecord:
     """read_pair, with numpy's errors for a damaged ``map.npy`` naming the file."""
     import pickle
     from pathlib import Path
