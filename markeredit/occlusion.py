@@ -55,19 +55,23 @@ def channel_max(a: np.ndarray) -> np.ndarray:
 
 
 SATURATED = 250.0   # a channel this bright may be clipped by the sensor
+HIGHLIGHT_SMOOTH = 2.0   # frame pixels over which a highlight's added light is smooth
 
 
-def highlight_misfit(frame: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    """How far ``frame`` ``(h, w, 3)`` is from ``expected`` plus white light (a specular
-    highlight adds the light's colour to every channel alike) ``(h, w)``: the spread of the
-    added light across the channels the sensor did not clip; ``inf`` where light was taken
-    away, not added. An occluder adds a colour of its own, not white."""
+def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float) -> np.ndarray:
+    """How far ``frame`` ``(h, w, 3)`` is from ``expected`` plus a highlight ``(h, w)``: a
+    specular highlight adds the light's white to every channel alike, smoothly over the
+    surface. The added light is read as the smoothed least lift over the channels (sensor-clipped
+    channels left out); what it leaves is the misfit, and ``inf`` where nothing was added
+    (beyond the ``noise``). An occluder adds its own colour and takes the print's texture
+    away, which no smooth white lift explains."""
     r = frame - expected
     free = frame < SATURATED
-    big = np.where(free, r, -1e6).max(-1)
-    small = np.where(free, r, 1e6).min(-1)
-    spread = np.where(free.any(-1), big - small, 0.0)
-    return np.where(r.min(-1) > 0, np.maximum(spread, 0.0), np.inf).astype(np.float32)
+    lift = np.where(free, r, 1e6).min(-1)
+    lift = np.where(free.any(-1), lift, r.max(-1))
+    lift = cv2.GaussianBlur(np.maximum(lift, 0).astype(np.float32), (0, 0), HIGHLIGHT_SMOOTH)
+    misfit = channel_max(np.where(free, np.abs(r - lift[..., None]), 0))
+    return np.where(lift > noise, misfit, np.inf).astype(np.float32)
 
 
 def is_grey(picture: np.ndarray) -> bool:
@@ -96,17 +100,20 @@ class OcclusionMatte:
                  grey: bool = False, still: bool = False):
         """grey: the marker is a grey picture (see ``is_grey``); it says nothing of colour, so
         cover is judged by luma alone. still: one photo, not a video: nothing is known of how
-        an occluder came in, so everything plainly not the marker covers it."""
+        an occluder came in, so everything plainly not the marker covers it (as in a video's
+        first frame)."""
         self.cfg, self.grey, self.still = config, grey, still
         c = config.cell
         self.grid = (-(-marker_hw[0] // c), -(-marker_hw[1] // c))
         self.prev = np.zeros(self.grid, np.float32)   # last matte, in marker cells
         self.coming = np.zeros(self.grid, bool)       # last frame's blobs at the outline, in cells
+        self.fresh = True                             # no frame seen since the start or a reset
         self.last: tuple[tuple[int, int, int, int], np.ndarray] | None = None  # (roi, matte) for --debug
 
     def reset(self) -> None:
         self.prev[:] = 0
         self.coming[:] = False
+        self.fresh = True
         self.last = None
 
     def _drop_misfits(self, core: np.ndarray, frame: np.ndarray, expected: np.ndarray,
@@ -134,6 +141,22 @@ class OcclusionMatte:
             if best >= self.cfg.explained:
                 core[lab == k] = 0
         return core
+
+    def _defocus(self, frame: np.ndarray, expected: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The marker under the defocus the frame shows, if it shows one: of the Gaussian
+        blurs ``cfg.blurs``, the one that brings ``expected`` clearly closest to the frame over
+        the marker (a global choice, as the camera's focus is: a per-pixel choice of blur would
+        also smooth the print into a flat occluder's colour)."""
+        if not self.cfg.blurs or on.sum() < 50:
+            return ()
+        err = lambda e: float(channel_max(np.abs(frame - e))[on].mean())
+        best, best_err = None, err(expected)
+        for s in self.cfg.blurs:
+            e = cv2.GaussianBlur(expected, (0, 0), s)
+            d = err(e)
+            if d < 0.97 * best_err:
+                best, best_err = e, d
+        return () if best is None else (best,)
 
     def _entered(self, core: np.ndarray, on: np.ndarray, was: np.ndarray,
                  seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -191,7 +214,7 @@ class OcclusionMatte:
         # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
         off = None
-        for e in (sharp, *(cv2.GaussianBlur(sharp, (0, 0), s) for s in cfg.blurs), *variants):
+        for e in (sharp, *self._defocus(frame, sharp, on), *variants):
             lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
             d = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
             off = d if off is None else np.minimum(off, d)
@@ -200,7 +223,7 @@ class OcclusionMatte:
         tol = cfg.noise + cfg.edge * contrast
         # a highlight's white is judged against the noise alone: the print's contrast
         # excuses misregistration, not colour
-        off = np.minimum(off, highlight_misfit(frame, sharp) * (tol / cfg.noise))
+        off = np.minimum(off, highlight_misfit(frame, sharp, cfg.noise) * (tol / cfg.noise))
         if confidence is not None:
             tol = tol * (2.0 - np.clip(np.nan_to_num(confidence) / cfg.unsure, 0, 1))
         score = off / tol
@@ -219,8 +242,13 @@ class OcclusionMatte:
         small[1:] = stats[1:, cv2.CC_STAT_AREA] < cfg.min_area
         core[small[lab]] = 0
         core = self._drop_misfits(core, frame, sharp, tol)
-        if not self.still:
+        # With no history (one photo, the first frame of a track) nothing is known of how an
+        # occluder came in: everything plainly not the marker covers it, and what persists
+        # stays covered.
+        coming = np.zeros(core.shape, bool)
+        if not (self.still or self.fresh):
             core, coming = self._entered(core, on, was, on & self.coming[cy, cx])
+        self.fresh = False
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)
@@ -236,7 +264,6 @@ class OcclusionMatte:
         prev[seen] = tot[seen] / cnt[seen]
         prev[~seen] = 0
         self.coming[:] = False
-        if not self.still:
-            self.coming.reshape(-1)[np.bincount(idx, weights=coming[on], minlength=size) > 0] = True
+        self.coming.reshape(-1)[np.bincount(idx, weights=coming[on], minlength=size) > 0] = True
         self.last = (roi, m)
         return m
