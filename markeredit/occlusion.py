@@ -7,8 +7,9 @@ an uncovered surface must not count:
 - light: beyond the compositor's smooth light and tone curve, white added to every channel
   alike is a highlight, not an occluder (a finer shading model would also explain away a
   dark hand as a shadow);
-- blur: the frame is compared with the marker under each blur it may show (defocus, and the
-  motion blur along the marker's motion), and the closest counts;
+- blur: the frame is compared with the marker sharp, under the defocus the frame shows
+  (chosen once per frame), and motion-blurred along the marker's motion by half and all of it
+  (a bending, turning surface blurs unevenly); the closest counts;
 - misregistration: blobs that one small shift of the marker explains are dropped;
 - noise and compression: the tolerance grows with the marker's local contrast, specks are
   dropped, and a less certain track is judged more leniently.
