@@ -338,16 +338,26 @@ CARRY_MIN_NCC = 0.5      # band-passed correlation of marker and image that says
 CARRY_CHECK = 0.8        # below this, an answer is doubtful: the carried map is tried beside it
 
 
+_MARKER_BANDS: dict[bytes, np.ndarray] = {}   # the last few markers' bands (a video asks every frame)
+
+
+def _band(img: np.ndarray) -> np.ndarray:
+    """Mid-frequency detail of an RGB picture's luma ``(h, w)`` float32."""
+    g = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return cv2.GaussianBlur(g, (0, 0), 1.2) - cv2.GaussianBlur(g, (0, 0), 5.0)
+
+
 def band_correlation(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray) -> float:
     """Normalised correlation of the marker's mid-frequency detail with the image's pulled
     back along ``m`` ``(Hm, Wm, 2)``, over ``valid`` ``(Hm, Wm)``: near 0 where the marker is
     not there, and unaffected by the light's level (a band-pass, then a correlation). The
     band starts above the finest scale, where a dim frame holds mostly sensor noise."""
-    def band(img: np.ndarray) -> np.ndarray:
-        g = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
-        return cv2.GaussianBlur(g, (0, 0), 1.2) - cv2.GaussianBlur(g, (0, 0), 5.0)
-
-    a, b = band(marker)[valid], band(sample(image, m))[valid]
+    key = content_key(marker)
+    if key not in _MARKER_BANDS:
+        if len(_MARKER_BANDS) >= 8:
+            _MARKER_BANDS.pop(next(iter(_MARKER_BANDS)))
+        _MARKER_BANDS[key] = _band(marker)
+    a, b = _MARKER_BANDS[key][valid], _band(sample(image, m))[valid]
     a, b = a - a.mean(), b - b.mean()
     den = float(np.sqrt((a * a).sum() * (b * b).sum()))
     return float((a * b).sum() / den) if den > 0 else 0.0
