@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import logging
 import os
@@ -361,9 +363,14 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
     log = setup_logging(prog, verbose)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _on_signal)
+    # What a command prints is held until its outputs have landed: a summary that cannot be
+    # written (a closed pipe, a full device) must not take the finished outputs with it, and
+    # no line may announce an output before it is in place.
+    held = io.StringIO()
     try:
-        with output_group():
-            return commands[args.command](args)
+        with contextlib.redirect_stdout(held):
+            with output_group():
+                code = commands[args.command](args)
     except KeyboardInterrupt:
         log.error("interrupted", exc_info=verbose)
         return 130
@@ -377,6 +384,25 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
         hint = "" if verbose else " (run with --verbose for the traceback)"
         log.error(f"internal error, {type(e).__name__}: {_message(e)}{hint}", exc_info=verbose)
         return 1
+    return _print_held(held.getvalue(), log, code)
+
+
+def _print_held(text: str, log: logging.Logger, code: int) -> int:
+    """Print a finished command's summary; when stdout fails, say so in one line (the
+    outputs are in place) and exit 1."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except (OSError, ValueError) as e:
+        # what is left in stdout's buffer must not fail again when Python exits
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        log.error(f"stdout: the summary could not be written ({why}); the outputs are in place")
+        return 1
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:

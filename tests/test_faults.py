@@ -526,3 +526,29 @@ def test_train_names_an_untrusted_scene_file(tmp_path):
     r = cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run", "--sfm", tmp_path / "bad")
     one_line(r, 1, f, "--trust-sfm")
     assert not (tmp_path / "ran").exists()
+
+
+# ---------------------------------------------------------------------------- landing outputs
+def _closed_pipe():
+    """A pipe whose reading end is closed: every write to the other end fails (EPIPE)."""
+    r, w = os.pipe()
+    os.close(r)
+    return w
+
+
+@pytest.mark.parametrize("stdout", ["closed pipe", "full device"])
+def test_a_summary_that_cannot_be_printed_keeps_the_outputs(clip, out, stdout):  # noqa: F811
+    """The summary line is printed after the outputs land: a closed pipe (``| true``) or a
+    full device (``> /dev/full``) on stdout costs the line, never the outputs."""
+    e = {k: v for k, v in os.environ.items() if k != "MARKEREDIT_DEBUG"}
+    fd = _closed_pipe() if stdout == "closed pipe" else os.open("/dev/full", os.O_WRONLY)
+    try:
+        r = subprocess.run([sys.executable, "-m", "markeredit", "track", str(clip / "marker.png"),
+                            "--marker", str(clip / "marker.png"), "-o", str(out / "t.json"),
+                            "--csv", str(out / "t.csv"), "--quiet"],
+                           stdout=fd, stderr=subprocess.PIPE, text=True, timeout=300, env=e)
+    finally:
+        os.close(fd)
+    one_line(r, 1, "stdout", "the outputs are in place")
+    assert sorted(p.name for p in out.iterdir()) == ["t.csv", "t.json"]
+    assert json.loads((out / "t.json").read_text())
