@@ -10,6 +10,7 @@ import os
 import sys
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 
@@ -99,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--overwrite", action="store_true")
     t = sub.add_parser("train", help="train MarkerNet on FlyingMarkers",
                        epilog="example: nm_core train --preset cpu-small -o runs/small --steps 4000")
-    t.add_argument("--preset", default="cpu-small",
+    t.add_argument("--preset",
                    help="cpu-small (default); cpu-small-fine (fine-tunes a cpu-small run given by "
                    "--init, for the second pass too); paper; tiny (tests)")
     t.add_argument("-o", "--output", required=True, help="run folder (checkpoints, log, curve)")
@@ -112,7 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="allow a MegaDepth scene_info file that only unpickling can read (it can "
                    "run code: only for files you trust)")
     t.add_argument("--seed", type=int, help="override the preset's seed")
-    t.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    t.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt with the "
+                   "run's own config (RUN_DIR/config.json); only a larger --steps, --workers and "
+                   "--threads may be given with it")
     t.add_argument("--init", help="fine-tune: start from these weights (a checkpoint of the same "
                    "preset, e.g. RUN_DIR/best.pt) with a fresh schedule")
     t.add_argument("--stop-after", type=positive_int, help="stop (with a checkpoint) after N steps of this run")
@@ -214,18 +217,29 @@ def cmd_convert_oxford(a) -> int:
 def cmd_train(a) -> int:
     from dataclasses import replace
 
-    from .train import TRAIN_PRESETS, train
+    from .train import RUNTIME_FIELDS, TRAIN_PRESETS, check_resumable, read_config, train
 
-    if a.preset not in TRAIN_PRESETS:
+    if a.preset is not None and a.preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown preset {a.preset!r}; choose from {', '.join(TRAIN_PRESETS)}")
+    if a.resume and a.init:
+        raise ValueError("give --resume (continue RUN_DIR) or --init (start from weights), not both")
     over = {k: v for k, v in (("steps", a.steps), ("batch", a.batch), ("images", a.images),
                               ("seed", a.seed), ("threads", a.threads), ("sfm", a.sfm),
                               ("init", a.init), ("workers", a.workers))
             if v is not None}
-    cfg = replace(TRAIN_PRESETS[a.preset], **over)
+    if a.resume:
+        # the run's own config; train() refuses a flag that would change it
+        check_resumable(a.output)
+        base = read_config(Path(a.output) / "config.json")
+        if a.preset is not None:
+            kept = ("steps", "batch", "images", "seed", "sfm", "init", *RUNTIME_FIELDS)
+            if replace(TRAIN_PRESETS[a.preset], **{k: getattr(base, k) for k in kept}) != base:
+                raise ValueError(f"--preset {a.preset}: the run in {a.output} was not started from "
+                                 "this preset; a resumed run keeps its config")
+    else:
+        base = TRAIN_PRESETS[a.preset or "cpu-small"]
+    cfg = replace(base, **over)
     check_device(a.device)
-    if a.resume and a.init:
-        raise ValueError("give --resume (continue RUN_DIR) or --init (start from weights), not both")
     if cfg.images != "builtin:train":
         from .synth import ImagePool
 

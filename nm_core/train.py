@@ -12,7 +12,7 @@ import json
 import os
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import cv2
@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from .losses import match_loss, sed_loss, sequence_l1_loss, visibility_loss
 from .model import MODEL_PRESETS, MarkerNet, ModelConfig
-from .model.checkpoint import config_to_dict, load_model, save_model
+from .model.checkpoint import config_from_dict, config_to_dict, load_model, save_model
 from .model.network import identity_map, warp_points
 from .neural import pass_size, refinement_inputs, resize_image
 from .synth import ImagePool, make_pair
@@ -452,6 +452,71 @@ def read_log(path: Path) -> list[dict]:
     return out
 
 
+# How a run is computed, not what it computes: a resumed run may change these.
+RUNTIME_FIELDS = ("workers", "threads", "trust_sfm")
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def check_resumable(run_dir: str | os.PathLike) -> None:
+    """Refuse a folder that holds no run to resume, naming what is missing."""
+    run = Path(run_dir)
+    if not (run / "last.pt").is_file():
+        raise FileNotFoundError(2, "no checkpoint to resume (last.pt is missing; run without "
+                                   "--resume to start a new run)", str(run / "last.pt"))
+    if not (run / "log.jsonl").is_file():
+        raise FileNotFoundError(2, "the run's log is missing; it cannot be resumed", str(run / "log.jsonl"))
+    if not (run / "config.json").is_file():
+        raise FileNotFoundError(2, "the run's config is missing; it cannot be resumed",
+                                str(run / "config.json"))
+
+
+def read_config(path: str | os.PathLike) -> TrainConfig:
+    """The config a run was started with (``RUN_DIR/config.json``), naming the file when it
+    cannot be read."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+        if not isinstance(d, dict) or not isinstance(d.get("model"), dict):
+            raise ValueError("no model")
+        known = {f.name for f in fields(TrainConfig)}
+        if set(d) - known:
+            raise ValueError(f"unknown keys {sorted(set(d) - known)}")
+        model = config_from_dict(d.pop("model"))
+        return TrainConfig(model=model, **{k: _tuples(v) for k, v in d.items()})
+    except FileNotFoundError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: not a readable run config ({e})") from None
+
+
+def resumed_config(run_cfg: TrainConfig, cfg: TrainConfig, where: str) -> TrainConfig:
+    """The config a resumed run goes on with: the run's own, with a larger (or equal) step
+    count and other runtime settings (workers, threads) taken from ``cfg``; any other
+    difference is refused, naming it."""
+    changed = [f.name for f in fields(TrainConfig) if f.name not in ("steps", *RUNTIME_FIELDS)
+               and getattr(cfg, f.name) != getattr(run_cfg, f.name)]
+    if changed:
+        k = changed[0]
+        what = "the model" if k == "model" else f"{k} {getattr(run_cfg, k)!r}"
+        asked = "another" if k == "model" else f"{getattr(cfg, k)!r}"
+        raise ValueError(f"{where}: the run was started with {what}, not {asked}; a resumed run "
+                         "keeps its config (start a new run, or --init from its weights, to change it)")
+    if cfg.steps < run_cfg.steps:
+        raise ValueError(f"{where}: the run is planned for {run_cfg.steps} steps; a resumed run may "
+                         f"extend it but not shorten it to {cfg.steps} (--stop-after ends a sitting sooner)")
+    return replace(run_cfg, steps=cfg.steps, **{k: getattr(cfg, k) for k in RUNTIME_FIELDS})
+
+
+def write_config(path: Path, cfg: TrainConfig) -> None:
+    """Write a run's config atomically."""
+    tmp = path.with_name(f".{path.name}.part")
+    tmp.write_text(json.dumps(asdict(cfg), indent=1))
+    os.replace(tmp, path)
+
+
 def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False, quiet: bool = False,
           device: str = "cpu", stop_after: int | None = None, trust_sfm: bool = False) -> dict:
     """Train, validate and checkpoint into ``run_dir``; returns the best validation record.
@@ -467,13 +532,12 @@ def train(cfg: TrainConfig, run_dir: str | os.PathLike, resume: bool = False, qu
     if stop_after is not None and stop_after < 1:
         raise ValueError(f"stop_after must be at least 1, not {stop_after}")
     run = Path(run_dir)
-    if resume and not (run / "last.pt").is_file():
-        raise FileNotFoundError(2, "no checkpoint to resume (last.pt is missing; run without "
-                                   "--resume to start a new run)", str(run / "last.pt"))
-    if resume and not (run / "log.jsonl").is_file():
-        raise FileNotFoundError(2, "the run's log is missing; it cannot be resumed", str(run / "log.jsonl"))
     if trust_sfm and cfg.sfm:
         cfg = replace(cfg, trust_sfm=True)
+    if resume:
+        # a resumed run goes on with the config it was started with, from its folder
+        check_resumable(run)
+        cfg = resumed_config(read_config(run / "config.json"), cfg, str(run / "config.json"))
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -498,7 +562,8 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
         run.mkdir(parents=True, exist_ok=True)
         if not resume and (run / "last.pt").exists():
             raise FileExistsError(f"{run}: holds a run already (pass --resume to continue it)")
-        (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+        if not resume:
+            write_config(run / "config.json", cfg)
 
     torch.manual_seed(cfg.seed)
     model = MarkerNet(cfg.model).to(device)
@@ -511,7 +576,14 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, quiet: bool, device: str,
         model.load_state_dict(m.state_dict())
         opt.load_state_dict(ck["optimizer"])
         step, best = ck["step"], json.loads(ck["best"])
+        # the log is written before the checkpoint: a kill between them leaves it ahead
         log = [r for r in read_log(run / "log.jsonl") if r["step"] <= step]
+        if [r["step"] for r in log] != list(range(1, step + 1)):
+            have = f"records up to step {log[-1]['step']}" if log else "no records"
+            raise ValueError(f"{run / 'log.jsonl'}: holds {have} ({len(log)} of them) but last.pt is "
+                             f"at step {step}; records were lost, so the run cannot be resumed")
+        if main and read_config(run / "config.json") != cfg:   # a longer --steps, checked
+            write_config(run / "config.json", cfg)
     elif cfg.init:
         m, ck = load_model(cfg.init, map_location=device)
         if ck["model_config"] != config_to_dict(cfg.model):

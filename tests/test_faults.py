@@ -552,3 +552,54 @@ def test_a_summary_that_cannot_be_printed_keeps_the_outputs(clip, out, stdout): 
     one_line(r, 1, "stdout", "the outputs are in place")
     assert sorted(p.name for p in out.iterdir()) == ["t.csv", "t.json"]
     assert json.loads((out / "t.json").read_text())
+
+
+# ---------------------------------------------------------------------------- resuming a run
+def _steps_of(run):
+    import torch
+
+    return torch.load(run / "last.pt", weights_only=True)["step"]
+
+
+def test_a_resume_goes_on_with_the_runs_own_config(tmp_path):
+    """--resume takes the run's config from its folder: no flags go on to the run's steps
+    (not the preset's), a flag that would change the run is refused and leaves it as it was,
+    a larger --steps extends it."""
+    run = tmp_path / "run"
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--steps", 4, "--stop-after", 2)
+    assert r.returncode == 0, r.stderr
+    config = (run / "config.json").read_bytes()
+    r = cli("nm_core", "train", "-o", run, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert _steps_of(run) == 4                          # the run's 4 steps, not tiny's 6
+    assert (run / "config.json").read_bytes() == config
+    for flags, word in ((["--seed", 5], "seed 0, not 5"), (["--batch", 4], "batch 2, not 4"),
+                        (["--preset", "cpu-small"], "--preset cpu-small"),
+                        (["--steps", 3], "not shorten it to 3")):
+        before = {p.name: p.read_bytes() for p in run.iterdir()}
+        r = cli("nm_core", "train", "-o", run, "--resume", *flags)
+        one_line(r, 1, word)
+        assert {p.name: p.read_bytes() for p in run.iterdir()} == before, flags
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--resume", "--steps", 6)
+    assert r.returncode == 0, r.stderr
+    assert _steps_of(run) == 6
+    assert json.loads((run / "config.json").read_text())["steps"] == 6
+    r = cli("nm_core", "train", "-o", run, "--resume", "--steps", 7, "--stop-after", 1)
+    assert r.returncode == 0, r.stderr
+    assert _steps_of(run) == 7
+
+
+@pytest.mark.parametrize("keep", [2, 0])
+def test_a_shortened_log_is_refused_on_resume(tmp_path, keep):
+    """A log that lost its last records (or all of them) while last.pt is at a later step is
+    refused, naming the log, and a refused resume leaves the run as it was (a larger
+    --steps is not written into config.json)."""
+    run = tmp_path / "run"
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--stop-after", 4)
+    assert r.returncode == 0, r.stderr
+    lines = (run / "log.jsonl").read_text().splitlines(keepends=True)
+    (run / "log.jsonl").write_text("".join(lines[:keep]))
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--resume", "--steps", 8)
+    one_line(r, 1, run / "log.jsonl", "step 4", "records were lost")
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
