@@ -102,19 +102,45 @@ class OutputGroup:
         self.staged: list[tuple[Path, Path]] = []     # (temporary, final)
 
     def commit(self) -> None:
-        landed = []
+        """Rename every staged output into place, or none: an output that already exists is
+        first kept aside (a hard link beside it, or a rename where links are not possible),
+        and when any rename fails, what landed is taken back and the old files restored.
+        Signals are held meanwhile, so Ctrl-C cannot stop it halfway."""
+        with held_signals():
+            self._commit()
+
+    def _commit(self) -> None:
+        kept: list[tuple[Path, Path, bool]] = []      # (final, its old file aside, linked)
+        landed: list[Path] = []
+        current = None
         try:
+            for _, final in self.staged:
+                current = final
+                if final.exists():
+                    kept.append(_keep_aside(final))
             for tmp, final in self.staged:
+                current = final
                 os.replace(tmp, final)
                 landed.append(final)
         except BaseException as e:
-            for final in landed:        # none or all: take back what already landed
+            olds = {final: (old, linked) for final, old, linked in kept}
+            for done in landed:         # none or all: take back what already landed
+                if done not in olds:
+                    with contextlib.suppress(OSError):
+                        os.unlink(done)
+            for final, (old, linked) in olds.items():   # and put the user's old files back
                 with contextlib.suppress(OSError):
-                    os.unlink(final)
+                    if linked and final not in landed:
+                        os.unlink(old)  # the old file is still in place (renaming a link onto it is a no-op)
+                    else:
+                        os.replace(old, final)
             self.discard()
             if isinstance(e, OSError):
-                raise OSError(e.errno, f"writing failed ({e.strerror})", str(final)) from None
+                raise OSError(e.errno, f"writing failed ({e.strerror})", str(current)) from None
             raise
+        for _, old, _ in kept:
+            with contextlib.suppress(OSError):
+                os.unlink(old)
         self.staged = []
 
     def discard(self) -> None:
@@ -122,6 +148,20 @@ class OutputGroup:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
         self.staged = []
+
+
+def _keep_aside(final: Path) -> tuple[Path, Path, bool]:
+    """Keep an existing output under a hidden name beside it until the group has landed:
+    a hard link leaves the file in place meanwhile; a rename is the fallback."""
+    fd, old = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".old{final.suffix}", dir=final.parent)
+    os.close(fd)
+    os.unlink(old)
+    try:
+        os.link(final, old)
+        return final, Path(old), True
+    except OSError:
+        os.replace(final, old)
+        return final, Path(old), False
 
 
 _GROUP: list[OutputGroup] = []

@@ -603,3 +603,35 @@ def test_a_shortened_log_is_refused_on_resume(tmp_path, keep):
     r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--resume", "--steps", 8)
     one_line(r, 1, run / "log.jsonl", "step 4", "records were lost")
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
+@pytest.mark.parametrize("links", [True, False])
+def test_a_failed_landing_with_overwrite_restores_the_old_outputs(tmp_path, monkeypatch, links):
+    """--overwrite and a rename that fails after another output landed: the outputs that
+    landed are taken back and the user's old files restored (kept aside by a hard link, or
+    by a rename where links fail), and the error names the output that failed."""
+    from nm_core import outputs
+
+    if not links:
+        def no_link(*a, **k):
+            raise OSError(1, "links not supported here")
+        monkeypatch.setattr(outputs.os, "link", no_link)
+    a, b = tmp_path / "a.json", tmp_path / "b.csv"
+    a.write_text("old a")
+    b.write_text("old b")
+    with pytest.raises(OSError) as e:
+        with outputs.output_group():
+            for p in (a, b):
+                with outputs.atomic_output(p, overwrite=True) as t:
+                    t.write_text("new")
+            os.unlink(t)                 # b's temporary file vanishes: its rename fails
+    assert e.value.filename == str(b)
+    assert (a.read_text(), b.read_text()) == ("old a", "old b")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.csv"]
+    # and when every rename works, the new files land and nothing is left aside
+    with outputs.output_group():
+        for p in (a, b):
+            with outputs.atomic_output(p, overwrite=True) as t:
+                t.write_text("new")
+    assert (a.read_text(), b.read_text()) == ("new", "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.csv"]
