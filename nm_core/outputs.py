@@ -16,14 +16,17 @@ class OutputError(ValueError):
 
 
 def check_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: bool = False) -> Path:
-    """Refuse an output that is one of the inputs, that exists (without ``overwrite``),
-    or whose folder is missing."""
+    """Refuse an output that is one of the inputs, that exists (without ``overwrite``), that
+    is not a regular file (a device, a FIFO), or whose folder is missing."""
     p = Path(path)
     for i in inputs:
         if i is not None and Path(i).exists() and p.exists() and os.path.samefile(p, i):
             raise OutputError(f"{p}: output is the same file as the input")
         if i is not None and Path(i).resolve() == p.resolve():
             raise OutputError(f"{p}: output is the same file as the input")
+    if p.exists() and not p.is_file() and not p.is_dir():
+        raise OutputError(f"{p}: is not a regular file (a device, a FIFO or a socket); an output "
+                          "never replaces one, even with --overwrite")
     if p.exists() and not overwrite:
         raise OutputError(f"{p}: output exists (pass --overwrite to replace it)")
     if p.is_dir():

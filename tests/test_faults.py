@@ -635,3 +635,21 @@ def test_a_failed_landing_with_overwrite_restores_the_old_outputs(tmp_path, monk
                 t.write_text("new")
     assert (a.read_text(), b.read_text()) == ("new", "new")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.csv"]
+
+
+def test_an_output_that_is_not_a_regular_file_is_refused(clip, out):  # noqa: F811
+    """A FIFO (or a device such as /dev/null) given as an output is refused, naming it, even
+    with --overwrite: it would be replaced by a regular file."""
+    fifo = out / "corners.csv"
+    os.mkfifo(fifo)
+    for extra in ([], ["--overwrite"]):
+        r = cli("markeredit", "track", clip / "marker.png", "--marker", clip / "marker.png",
+                "-o", out / "t.json", "--csv", fifo, *extra)
+        one_line(r, 1, fifo, "not a regular file")
+        assert fifo.is_fifo()
+        nothing_in(out, "corners.csv")
+    r = cli("nm_core", "match", clip / "marker.png", clip / "marker.png", "-o", out / "m.npz",
+            "--viz", fifo, "--method", "sift-h", "--overwrite", quiet=False)
+    one_line(r, 1, fifo, "not a regular file")
+    assert fifo.is_fifo()
+    nothing_in(out, "corners.csv")
