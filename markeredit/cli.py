@@ -136,17 +136,26 @@ def _inputs(a) -> tuple:
     return (a.video, *a.marker, *(getattr(a, "ad", None) or ()), a.weights)
 
 
+# What each data output holds, and the suffixes that say so.
+DATA_SUFFIXES = {"-o": ((".json",), "a track file (-o)"), "--csv": ((".csv",), "a --csv of corner pins"),
+                 "--maps": ((".npz",), "a --maps archive")}
+
+
 def _check_outputs(a, photo: bool, media=(), others=()):
     """Before any work: every output against the inputs and the others, its folder
-    writable, and its suffix one the picture or video it receives can be written in."""
+    writable, and its suffix one what it receives (a picture, a video, a track file, CSV,
+    a map archive) can be written in."""
     from nm_core.cli import check_device
     from nm_core.images import check_image_output
-    from nm_core.outputs import check_outputs
+    from nm_core.outputs import check_outputs, check_suffix
 
     from .video import check_video_output
 
     check_outputs([(o, "-o" if what == "output" else what) for o, what in (*media, *others)],
                   inputs=_inputs(a), overwrite=a.overwrite)
+    for o, what in others:
+        if o:
+            check_suffix(o, *DATA_SUFFIXES[what])
     for o, what in media:
         if o and photo:
             check_image_output(o, f"{what} (the input {a.video} is a photo)")

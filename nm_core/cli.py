@@ -130,12 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_match(a) -> int:
     from . import load_matcher
     from .images import check_image_output, load_image, save_image
-    from .outputs import atomic_output, check_outputs
+    from .outputs import atomic_output, check_outputs, check_suffix
     from .viz import visualize
 
     marker, image = load_image(a.marker), load_image(a.image)
     ins = (a.marker, a.image, a.weights)
     check_outputs(((a.output, "-o"), (a.viz, "--viz")), inputs=ins, overwrite=a.overwrite)
+    check_suffix(a.output, (".npz",), "a match archive (-o)")
     if a.viz:
         check_image_output(a.viz, "--viz")
     if a.method is None or "neural" in a.method:
@@ -186,12 +187,13 @@ def cmd_synth(a) -> int:
 def cmd_eval(a) -> int:
     from . import load_matcher
     from .evaluate import evaluate, format_table, to_json
-    from .outputs import atomic_output, check_output
+    from .outputs import atomic_output, check_output, check_suffix
     from .pairs import pair_dirs
 
     pair_dirs(a.folder)  # fail on a bad folder before loading any model
     if a.json:
         check_output(a.json, inputs=(a.folder, a.weights), overwrite=a.overwrite)
+        check_suffix(a.json, (".json",), "a --json of scores")
     if any("neural" in m for m in a.method):
         check_device(a.device)
     matchers = [load_matcher(n, weights=a.weights, device=a.device) for n in a.method]

@@ -37,6 +37,16 @@ def check_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: bool
     return p
 
 
+def check_suffix(path: str | os.PathLike, suffixes: tuple[str, ...], what: str) -> None:
+    """Refuse a data output whose suffix does not say what goes in it (a track file named
+    .mp4, a map archive named .png), before any work."""
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        got = f"suffix {p.suffix!r}" if p.suffix else "no suffix"
+        need = suffixes[0] if len(suffixes) == 1 else "one of " + ", ".join(suffixes)
+        raise OutputError(f"{p}: {what} needs {need} ({got})")
+
+
 def check_writable(folder: str | os.PathLike, name: str | None = None) -> None:
     """Refuse a folder that files cannot be created in, naming the folder.
 

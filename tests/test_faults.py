@@ -653,3 +653,31 @@ def test_an_output_that_is_not_a_regular_file_is_refused(clip, out):  # noqa: F8
     one_line(r, 1, fifo, "not a regular file")
     assert fifo.is_fifo()
     nothing_in(out, "corners.csv")
+
+
+@pytest.mark.parametrize("args, bad, need", [
+    (["-o", "track.mp4"], "track.mp4", ".json"),
+    (["-o", "t.json", "--csv", "corners.txt"], "corners.txt", ".csv"),
+    (["-o", "t.json", "--maps", "maps.png"], "maps.png", ".npz"),
+    (["-o", "t.json", "--maps", "maps"], "maps", "no suffix"),
+])
+def test_a_data_output_needs_its_suffix(clip, out, args, bad, need):  # noqa: F811
+    """Track files, CSV and map archives are checked by suffix before any work, as video and
+    picture outputs are: a zip named .png or JSON named .mp4 is refused."""
+    t0 = time.time()
+    args = [out / x if i % 2 else x for i, x in enumerate(args)]
+    r = cli("markeredit", "track", clip / "clip.mp4", "--marker", clip / "marker.png", *args)
+    one_line(r, 1, out / bad, need)
+    assert time.time() - t0 < 30
+    nothing_in(out)
+
+
+def test_nm_core_data_outputs_need_their_suffix(clip, out, tmp_path):  # noqa: F811
+    r = cli("nm_core", "match", clip / "marker.png", clip / "marker.png", "-o", out / "m.png",
+            "--method", "sift-h", quiet=False)
+    one_line(r, 1, out / "m.png", ".npz")
+    r = cli("nm_core", "synth", "-o", tmp_path / "fm", "--n", 1, "--size", "64x48")
+    assert r.returncode == 0, r.stderr
+    r = cli("nm_core", "eval", tmp_path / "fm", "--json", out / "scores.txt")
+    one_line(r, 1, out / "scores.txt", ".json")
+    nothing_in(out)
