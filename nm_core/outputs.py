@@ -3,12 +3,19 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
+import logging
 import os
+import re
 import signal
 import shutil
+import stat
 import tempfile
+import time
 from pathlib import Path
 from typing import Iterator
+
+log = logging.getLogger("nm_core")
 
 
 class OutputError(ValueError):
@@ -113,6 +120,13 @@ class OutputGroup:
 
     def __init__(self):
         self.staged: list[tuple[Path, Path]] = []     # (temporary, final)
+        self.locks: list[int] = []                    # held on the temporary files until they land
+
+    def _release(self) -> None:
+        for fd in self.locks:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self.locks = []
 
     def commit(self) -> None:
         """Rename every staged output into place, or none: an output that already exists is
@@ -155,12 +169,14 @@ class OutputGroup:
             with contextlib.suppress(OSError):
                 os.unlink(old)
         self.staged = []
+        self._release()
 
     def discard(self) -> None:
         for tmp, _ in self.staged:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
         self.staged = []
+        self._release()
 
 
 def _keep_aside(final: Path) -> tuple[Path, Path, bool]:
@@ -175,6 +191,48 @@ def _keep_aside(final: Path) -> tuple[Path, Path, bool]:
     except OSError:
         os.replace(final, old)
         return final, Path(old), False
+
+
+STALE_AFTER = 60.0     # seconds a temporary file must have been left alone to count as stale
+
+
+def _lock(fd: int) -> None:
+    """Mark a temporary file as in use by this process: a later run removes only unlocked
+    ones (the lock goes with the process, however it ends, kill -9 included)."""
+    with contextlib.suppress(OSError):
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def remove_stale_parts(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of the output ``path`` that a killed run left behind
+    (``.NAME.XXXXXXXX.part.SUFFIX`` beside it): only those no live process holds locked and
+    that nothing has written for a minute. Returns what was removed."""
+    p = Path(path)
+    pattern = re.compile(re.escape(f".{p.stem}.") + r"[a-z0-9_]{8}" + re.escape(f".part{p.suffix}"))
+    removed = []
+    try:
+        names = [n for n in os.listdir(p.parent) if pattern.fullmatch(n)]
+    except OSError:
+        return removed
+    for name in names:
+        stale = p.parent / name
+        try:
+            st = os.lstat(stale)
+            if not stat.S_ISREG(st.st_mode) or time.time() - st.st_mtime < STALE_AFTER:
+                continue
+            fd = os.open(stale, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)   # held: a live run is writing it
+            os.unlink(stale)
+            removed.append(stale)
+            log.warning(f"{stale}: removed a temporary file that a killed run left behind")
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+    return removed
 
 
 _GROUP: list[OutputGroup] = []
@@ -213,17 +271,19 @@ def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: boo
         raise OutputError(f"{p}: given as two outputs; name each its own file")
     # A signal between creating the file and entering the cleanup would leave it behind:
     # hold them until the cleanup is armed, then let a pending one land inside it.
+    remove_stale_parts(p)
     old = signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".part{p.suffix}", dir=p.parent)
     except BaseException:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
         raise
+    _lock(fd)    # held until the file lands or is removed (by the group, when in one)
     try:
         if group is not None:
             group.staged.append((Path(tmp), p))
+            group.locks.append(fd)
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
-        os.close(fd)
         os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would outlive the rename
         yield Path(tmp)
         if group is None:
@@ -236,6 +296,9 @@ def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: boo
             strerror = e.strerror if e.filename == tmp else f"writing failed ({e.strerror})"
             raise OSError(e.errno, strerror, str(p)) from None
         raise
+    finally:
+        if group is None:
+            os.close(fd)
 
 
 @contextlib.contextmanager

@@ -681,3 +681,29 @@ def test_nm_core_data_outputs_need_their_suffix(clip, out, tmp_path):  # noqa: F
     r = cli("nm_core", "eval", tmp_path / "fm", "--json", out / "scores.txt")
     one_line(r, 1, out / "scores.txt", ".json")
     nothing_in(out)
+
+
+def test_a_stale_temporary_file_of_a_killed_run_is_removed(clip, out):  # noqa: F811
+    """kill -9 leaves a hidden .part beside the output: the next run of the same command
+    removes it (unlocked, and a minute old); one that a live process holds, or that was
+    written just now, is left alone."""
+    stale, held, fresh = (out / f".t.{x}.part.json" for x in ("abcd1234", "held5678", "fresh901"))
+    for p in (stale, held, fresh):
+        p.write_text("{partial")
+    old = time.time() - 300
+    for p in (stale, held):
+        os.utime(p, (old, old))
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time\n"
+                               f"fd = os.open({str(held)!r}, os.O_RDONLY)\n"
+                               "fcntl.flock(fd, fcntl.LOCK_EX)\nprint('locked', flush=True)\n"
+                               "time.sleep(120)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        r = cli("markeredit", "track", clip / "marker.png", "--marker", clip / "marker.png",
+                "-o", out / "t.json")
+        one_line(r, 0, stale, "killed run")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert sorted(p.name for p in out.iterdir()) == sorted([held.name, fresh.name, "t.json"])
+    assert json.loads((out / "t.json").read_text())
