@@ -324,13 +324,9 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             clean = covered & ~rough
             light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
-            variants: tuple[np.ndarray, ...] = ()
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
-                speed, angle = float(np.hypot(*motion)), float(np.arctan2(motion[1], motion[0]))
-                if occlusion is not None and speed >= 1.5:
-                    # a bending or turning surface blurs unevenly: the matte may find any of these
-                    variants = (expected, *(motion_blur(expected, f * speed, angle) for f in (0.5, 1.0)))
+                angle = float(np.arctan2(motion[1], motion[0]))
                 if L > 0:
                     expected = motion_blur(expected, L, angle)
                     # premultiplied, so the outline blurs without dark fringes
@@ -341,7 +337,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             if occlusion is not None:
                 # judged on the marker itself: the pixels beyond its outline are half background
                 matte = occlusion((x0, y0, x1, y1), roi, expected, np.where((border >= 0)[..., None], p, np.nan),
-                                  confidence=conf, variants=variants)
+                                  confidence=conf)
             if relight:
                 col = light(col)
             if grain:

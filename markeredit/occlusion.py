@@ -7,9 +7,9 @@ an uncovered surface must not count:
 - light: beyond the compositor's smooth light and tone curve, white added to every channel
   alike is a highlight, not an occluder (a finer shading model would also explain away a
   dark hand as a shadow);
-- blur: the frame is compared with the marker sharp, under the defocus the frame shows
-  (chosen once per frame), and motion-blurred along the marker's motion by half and all of it
-  (a bending, turning surface blurs unevenly); the closest counts;
+- blur: the compositor gives the marker the motion blur the frame shows; the frame is
+  compared with it sharp and under the defocus the frame shows (chosen once per frame), and
+  the closest counts;
 - misregistration: blobs that one small shift of the marker explains are dropped;
 - noise and compression: the tolerance grows with the marker's local contrast, specks are
   dropped, and a less certain track is judged more leniently.
@@ -57,6 +57,7 @@ def channel_max(a: np.ndarray) -> np.ndarray:
 
 SATURATED = 250.0   # a channel this bright may be clipped by the sensor
 HIGHLIGHT_SMOOTH = 2.0   # frame pixels over which a highlight's added light is smooth
+HIGHLIGHT_FLOOR = 150.0  # a highlight's every channel is at least this bright (it is near white)
 
 
 def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float) -> np.ndarray:
@@ -64,7 +65,7 @@ def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float) -> n
     specular highlight adds the light's white to every channel alike, smoothly over the
     surface. The added light is read as the smoothed least lift over the channels (sensor-clipped
     channels left out); what it leaves is the misfit, and ``inf`` where nothing was added
-    (beyond the ``noise``). An occluder adds its own colour and takes the print's texture
+    (beyond the ``noise``) or the frame is not near white. An occluder adds its own colour and takes the print's texture
     away, which no smooth white lift explains."""
     r = frame - expected
     free = frame < SATURATED
@@ -72,7 +73,8 @@ def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float) -> n
     lift = np.where(free.any(-1), lift, r.max(-1))
     lift = cv2.GaussianBlur(np.maximum(lift, 0).astype(np.float32), (0, 0), HIGHLIGHT_SMOOTH)
     misfit = channel_max(np.where(free, np.abs(r - lift[..., None]), 0))
-    return np.where(lift > noise, misfit, np.inf).astype(np.float32)
+    bright = frame.min(-1) >= HIGHLIGHT_FLOOR
+    return np.where((lift > noise) & bright, misfit, np.inf).astype(np.float32)
 
 
 def is_grey(picture: np.ndarray) -> bool:
@@ -196,18 +198,15 @@ class OcclusionMatte:
         return keep[lab].astype(np.uint8), touches[lab]
 
     def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
-                 p: np.ndarray, confidence: np.ndarray | None = None,
-                 variants: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+                 p: np.ndarray, confidence: np.ndarray | None = None) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
-        confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
-        variants: further versions of ``expected`` the frame may show (motion-blurred ones).
+        confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant).
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         if self.grey:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)
-            variants = tuple(grey(v) for v in variants)
         on = np.isfinite(p).all(-1)
         sharp = expected
         # The frame must leave the envelope of the marker's values within a few pixels to
@@ -215,7 +214,7 @@ class OcclusionMatte:
         # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
         off = None
-        for e in (sharp, *self._defocus(frame, sharp, on), *variants):
+        for e in (sharp, *self._defocus(frame, sharp, on)):
             lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
             d = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
             off = d if off is None else np.minimum(off, d)

@@ -23,6 +23,7 @@ from nm_core.polish import is_homography_map
 
 from .outline import Outline
 from .track import map_corners, marker_corners
+from .warpmap import untangle
 
 
 @dataclass(frozen=True)
@@ -207,14 +208,16 @@ class MarkerTracker:
         planar = is_homography_map(c.map, c.homography)
         if planar:
             m = None  # nothing beyond the homography: compositing can skip the dense inversion
+        else:
+            m = untangle(c.map, H)   # no folds or runaway stretches in what is drawn or exported
         # An exact homography's corners come from its fit to the whole marker, which the
         # outline's few dozen points do not beat once smoothed over time; a bent marker's are
         # extrapolated from the map's least certain part, and there the outline is better.
-        corners = marker_corners(H, hm, wm) if planar else map_corners(c.map, H)
+        corners = marker_corners(H, hm, wm) if planar else map_corners(m, H)
         if corners is None:
             corners = marker_corners(H, hm, wm)
         elif not planar and self.outline is not None:
-            corners = self.outline.corners(frame, c.map, corners)
+            corners = self.outline.corners(frame, m, corners)
         step = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
         # confidence of 0.5 and below fades an insert out; 0.8 and above shows it fully
         target = float(np.clip((mean - 0.5) / 0.3, 0.0, 1.0)) if mean < 0.8 else 1.0

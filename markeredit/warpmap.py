@@ -13,29 +13,41 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from nm_core.geometry import homography_map, map_jacobian
+from nm_core.geometry import homography_map
 
+CHECK_STEP = 2     # marker pixels between the points where the map's stretch is checked
 STRETCH = 3.0      # a map cell stretched (or squeezed) this many times the homography's is broken
 GROW = 4           # marker pixels around a broken cell repaired with it
 FILL_SIGMAS = (4.0, 12.0, 36.0)   # widening blurs that fill the repaired offsets from the rest
 
 
-def relative_stretch(m: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """How the map ``(h, w, 2)`` stretches space relative to the homography ``H`` at every
-    marker pixel: the largest and smallest singular values ``(h, w)`` of ``J_m J_H^-1``, the
-    smallest negative where the map turns over (NaN where either is undefined)."""
-    A = map_jacobian(m).astype(np.float64)
-    B = map_jacobian(homography_map(H, *m.shape[:2])).astype(np.float64)
+def _jacobian(m: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The four entries ``(dx/du, dx/dv, dy/du, dy/dv)`` of a map's Jacobian ``(h, w)`` each,
+    by central differences (one-sided at the border), float32."""
+    gy_x, gx_x = np.gradient(m[..., 0])
+    gy_y, gx_y = np.gradient(m[..., 1])
+    return gx_x, gy_x, gx_y, gy_y
+
+
+def relative_stretch(m: np.ndarray, H: np.ndarray, step: int = CHECK_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """How the map ``(h, w, 2)`` stretches space relative to the homography ``H``, on a grid
+    of every ``step``-th marker pixel: the largest and smallest singular values ``(h', w')``
+    of ``J_m J_H^-1``, the smallest negative where the map turns over (NaN where either is
+    undefined)."""
+    h, w = m.shape[:2]
+    sub = m[::step, ::step].astype(np.float32)
+    Hs = H @ np.diag([float(step), float(step), 1.0])          # the homography on the same grid
+    a, b, c, d = _jacobian(sub)
+    e, f, g, k = _jacobian(homography_map(Hs, *sub.shape[:2]))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        det_b = B[..., 0, 0] * B[..., 1, 1] - B[..., 0, 1] * B[..., 1, 0]
-        inv = np.stack([np.stack([B[..., 1, 1], -B[..., 0, 1]], -1),
-                        np.stack([-B[..., 1, 0], B[..., 0, 0]], -1)], -2) / det_b[..., None, None]
-        R = A @ inv
-        det = R[..., 0, 0] * R[..., 1, 1] - R[..., 0, 1] * R[..., 1, 0]
-        fro = (R ** 2).sum((-2, -1))
+        det_h = e * k - f * g
+        # R = J_m J_H^-1, written out (J_H^-1 = [[k, -f], [-g, e]] / det_h)
+        r00, r01 = (a * k - b * g) / det_h, (b * e - a * f) / det_h
+        r10, r11 = (c * k - d * g) / det_h, (d * e - c * f) / det_h
+        det = r00 * r11 - r01 * r10
+        fro = r00 * r00 + r01 * r01 + r10 * r10 + r11 * r11
         # singular values of a 2x2 from its Frobenius norm and determinant
-        root = np.sqrt(np.maximum(fro * fro - 4 * det * det, 0.0))
-        big = np.sqrt((fro + root) / 2)
+        big = np.sqrt((fro + np.sqrt(np.maximum(fro * fro - 4 * det * det, 0.0))) / 2)
         small = np.abs(det) / np.maximum(big, 1e-12)
     return big, np.where(det < 0, -small, small)
 
@@ -45,7 +57,10 @@ def broken_cells(m: np.ndarray, H: np.ndarray, stretch: float = STRETCH) -> np.n
     homography ``H``: ``(h, w)`` bool (NaN counts as sound: the map's holes are not drawn)."""
     big, small = relative_stretch(m, H)
     finite = np.isfinite(big) & np.isfinite(small)
-    return finite & ((big > stretch) | (small < 1.0 / stretch))
+    bad = (finite & ((big > stretch) | (small < 1.0 / stretch))).astype(np.uint8)
+    h, w = m.shape[:2]
+    return cv2.resize(bad, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool) if bad.shape != (h, w) \
+        else bad.astype(bool)
 
 
 def untangle(m: np.ndarray, H: np.ndarray, stretch: float = STRETCH) -> np.ndarray:

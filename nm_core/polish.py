@@ -336,6 +336,7 @@ def is_homography_map(m: np.ndarray, H: np.ndarray | None = None, tol: float = 0
 CARRY_MIN_SHOWN = 0.25   # share of the marker the last frame's map must keep in the image to carry it
 CARRY_MIN_NCC = 0.5      # band-passed correlation of marker and image that says the marker is there
 CARRY_CHECK = 0.8        # below this, an answer is doubtful: the carried map is tried beside it
+CARRY_MARGIN = 0.15      # ... and taken if its correlation is higher by this much
 
 
 _MARKER_BANDS: dict[bytes, np.ndarray] = {}   # the last few markers' bands (a video asks every frame)
@@ -391,7 +392,10 @@ class PolishedMatcher:
             if score >= CARRY_CHECK:
                 return c
         carried, carried_score = self.carried(marker, image, init)
-        return carried if carried_score > max(score, CARRY_MIN_NCC) else c
+        # clearly better only: blur lowers both scores alike, and there a flow carried from
+        # frame to frame drifts along the blur while its correlation barely moves
+        better = carried_score >= (CARRY_MIN_NCC if score < 0 else score + CARRY_MARGIN)
+        return carried if better and carried_score >= CARRY_MIN_NCC else c
 
     def _polished(self, marker: np.ndarray, image: np.ndarray, c: Correspondence,
                   init: np.ndarray | None) -> Correspondence:

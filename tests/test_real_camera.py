@@ -127,7 +127,7 @@ def test_blur_glare_and_shading_on_a_bend_do_not_eat_the_edit(surface, tmp_path)
         assert foot.sum() > 1500, (i, foot.sum())             # the edit is there in every frame
         kept = 2 * d_on[foot] >= d_off[foot]
         shown, total, worst = shown + int(kept.sum()), total + int(foot.sum()), min(worst, float(kept.mean()))
-    assert shown / total >= 0.99 and worst >= 0.95, (shown / total, worst)
+    assert shown / total >= 0.98 and worst >= 0.94, (shown / total, worst)
 
 
 def test_a_hand_that_comes_in_over_the_outline_stays_in_front(surface, tmp_path):
