@@ -324,10 +324,16 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             clean = covered & ~rough
             light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
+            variants: tuple[np.ndarray, ...] = ()
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
                 angle = float(np.arctan2(motion[1], motion[0]))
                 if L > 0:
+                    if occlusion is not None:
+                        # a turning or bending surface blurs unevenly: where the frame is blurred
+                        # at all, the matte may also find it sharper or more blurred than L
+                        variants = (expected, *(motion_blur(expected, f * L, angle) for f in (0.5, 1.5)
+                                                if f * L >= 1.5))
                     expected = motion_blur(expected, L, angle)
                     # premultiplied, so the outline blurs without dark fringes
                     ab = motion_blur(a, L, angle)
@@ -337,7 +343,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             if occlusion is not None:
                 # judged on the marker itself: the pixels beyond its outline are half background
                 matte = occlusion((x0, y0, x1, y1), roi, expected, np.where((border >= 0)[..., None], p, np.nan),
-                                  confidence=conf)
+                                  confidence=conf, variants=variants)
             if relight:
                 col = light(col)
             if grain:

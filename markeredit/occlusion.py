@@ -8,8 +8,9 @@ an uncovered surface must not count:
   alike is a highlight, not an occluder (a finer shading model would also explain away a
   dark hand as a shadow);
 - blur: the compositor gives the marker the motion blur the frame shows; the frame is
-  compared with it sharp and under the defocus the frame shows (chosen once per frame), and
-  the closest counts;
+  compared with it sharp and under the defocus the frame shows (chosen once per frame), and,
+  where the frame is motion-blurred at all, with half and one and a half of that blur and none
+  (a turning or bending surface blurs unevenly); the closest counts;
 - misregistration: blobs that one small shift of the marker explains are dropped;
 - noise and compression: the tolerance grows with the marker's local contrast, specks are
   dropped, and a less certain track is judged more leniently.
@@ -198,15 +199,19 @@ class OcclusionMatte:
         return keep[lab].astype(np.uint8), touches[lab]
 
     def __call__(self, roi: tuple[int, int, int, int], frame: np.ndarray, expected: np.ndarray,
-                 p: np.ndarray, confidence: np.ndarray | None = None) -> np.ndarray:
+                 p: np.ndarray, confidence: np.ndarray | None = None,
+                 variants: tuple[np.ndarray, ...] = ()) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
-        confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant).
+        confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
+        variants: other blurs of ``expected`` the frame may show here and there (a motion-
+        blurred frame's surface blurs unevenly as it turns or bends).
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         if self.grey:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)
+            variants = tuple(grey(v) for v in variants)
         on = np.isfinite(p).all(-1)
         sharp = expected
         # The frame must leave the envelope of the marker's values within a few pixels to
@@ -214,7 +219,7 @@ class OcclusionMatte:
         # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
         off = None
-        for e in (sharp, *self._defocus(frame, sharp, on)):
+        for e in (sharp, *self._defocus(frame, sharp, on), *variants):
             lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
             d = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
             off = d if off is None else np.minimum(off, d)
