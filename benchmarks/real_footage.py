@@ -67,7 +67,7 @@ class Clip:
     crossed: tuple[tuple[int, int], ...] = ()         # frame ranges where something covers the edit
 
 
-# The surfaces of the known clips, chosen by looking at frame 0 (see ../shared/data/README.md).
+# The surfaces of the known clips of the test footage, chosen by looking at frame 0.
 KNOWN = {
     "bruegel.mp4": Clip((190, 165, 140, 110)),
     "hoodie_teddy.mp4": Clip((40, 0, 300, 110), edit=(130, 25, 120, 45)),
