@@ -5,6 +5,8 @@ import argparse
 import logging
 import sys
 
+from nm_core.cli import int_at_least, whole_number
+
 log = logging.getLogger("markeredit")
 
 EXAMPLES = """examples:
@@ -27,25 +29,10 @@ def _region(text: str) -> tuple[int, int, int, int]:
 
 
 def _crf(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
+    v = whole_number(text)
     if not 0 <= v <= 51:
         raise argparse.ArgumentTypeError(f"{v} is outside H.264's 0 (lossless) to 51 range")
     return v
-
-
-def _at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"must be at least {low}, not {v}")
-        return v
-    return parse
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -94,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", required=True, help="track file (.json)")
     t.add_argument("--csv", help="also write corner pins as CSV")
     t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
-    t.add_argument("--stride", type=_at_least(1), default=8, help="marker pixels between saved map samples (default 8)")
+    t.add_argument("--stride", type=int_at_least(1), default=8, help="marker pixels between saved map samples (default 8)")
     _debug(t)
     _common(t)
 
@@ -117,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--marker", required=True, action="append",
                    help="frame N after editing, or an RGBA layer of the frame's size; repeat it "
                         "for edits on surfaces that move apart")
-    g.add_argument("--keyframe", type=_at_least(0), default=0, help="the edited frame's index (default 0)")
+    g.add_argument("--keyframe", type=int_at_least(0), default=0, help="the edited frame's index (default 0)")
     g.add_argument("--region", type=_region, action="append",
                    help="x,y,w,h of the surface to track (default: around the edit); one per --marker")
     g.add_argument("-o", "--output", required=True, help="output video (.mp4)")

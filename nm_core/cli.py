@@ -33,16 +33,6 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, not {v}")
-    return v
-
-
 def _methods(text: str) -> list[str]:
     names = [t.strip() for t in text.split(",") if t.strip()]
     if not names:
@@ -73,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="write a FlyingMarkers pair folder",
                        epilog="example: nm_core synth -o fm_test --n 200 --seed 1")
     s.add_argument("-o", "--output", required=True, help="folder to create")
-    s.add_argument("--n", type=positive_int, default=100, help="number of pairs")
+    s.add_argument("--n", type=int_at_least(1), default=100, help="number of pairs")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--size", type=_size, default=(480, 640), help="image size WxH (default 640x480)")
     s.add_argument("--marker-size", type=_size, default=None, help="marker size WxH (default: --size)")
@@ -104,8 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cpu-small (default); cpu-small-fine (fine-tunes a cpu-small run given by "
                    "--init, for the second pass too); paper; tiny (tests)")
     t.add_argument("-o", "--output", required=True, help="run folder (checkpoints, log, curve)")
-    t.add_argument("--steps", type=positive_int, help="override the preset's step count")
-    t.add_argument("--batch", type=positive_int, help="override the preset's batch size")
+    t.add_argument("--steps", type=int_at_least(1), help="override the preset's step count")
+    t.add_argument("--batch", type=int_at_least(1), help="override the preset's batch size")
     t.add_argument("--images", help="train on this image folder instead of builtin:train")
     t.add_argument("--sfm", help="posed pairs for L_SED: a COLMAP project (sparse/0 + images/) "
                    "or a MegaDepth root (scene_info/); default: synthetic posed scenes")
@@ -118,10 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "--threads may be given with it")
     t.add_argument("--init", help="fine-tune: start from these weights (a checkpoint of the same "
                    "preset, e.g. RUN_DIR/best.pt) with a fresh schedule")
-    t.add_argument("--stop-after", type=positive_int, help="stop (with a checkpoint) after N steps of this run")
+    t.add_argument("--stop-after", type=int_at_least(1), help="stop (with a checkpoint) after N steps of this run")
     t.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
-    t.add_argument("--threads", type=positive_int, help="torch CPU threads")
-    t.add_argument("--workers", type=_count, help="data-loading processes (the synthesis is on the "
+    t.add_argument("--threads", type=int_at_least(1), help="torch CPU threads")
+    t.add_argument("--workers", type=int_at_least(0), help="data-loading processes (the synthesis is on the "
                    "CPU: on a GPU give it most cores)")
     t.add_argument("--quiet", action="store_true")
     return p
@@ -276,15 +266,22 @@ def _on_signal(signum, frame):
 EXPECTED = (ValueError, OSError, RuntimeError, FloatingPointError, LookupError)
 
 
-def positive_int(text: str) -> int:
-    """An argparse type: an integer of at least 1."""
+def whole_number(text: str) -> int:
+    """An argparse type: an integer, or a usage error that says what it got."""
     try:
-        v = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, not {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, not {v}")
-    return v
+
+
+def int_at_least(low: int):
+    """An argparse type: an integer of at least ``low``."""
+    def parse(text: str) -> int:
+        v = whole_number(text)
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, not {v}")
+        return v
+    return parse
 
 
 def check_device(device: str) -> None:
