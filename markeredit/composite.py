@@ -14,7 +14,7 @@ from nm_core.geometry import apply_homography, inside, invert_map, pixel_grid, s
 from nm_core.filters import wide_blur
 from nm_core.synth.photometric import motion_blur
 
-from .occlusion import OcclusionMatte, channel_max
+from .occlusion import CLEARLY_BETTER, OcclusionMatte, channel_max
 from .tracker import TrackState
 from .track import marker_corners
 from .warpmap import untangle
@@ -245,7 +245,7 @@ def blur_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
         if L < 1.5:
             continue
         err = float(channel_max(np.abs(frame - motion_blur(expected, L, angle)))[inner].mean())
-        if err < 0.97 * best_err:
+        if err < CLEARLY_BETTER * best_err:
             best, best_err = L, err
     return best
 

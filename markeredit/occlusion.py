@@ -56,6 +56,7 @@ def channel_max(a: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
 
 
+CLEARLY_BETTER = 0.97   # a blur is taken only if it leaves less than this share of the error
 SATURATED = 250.0   # a channel this bright may be clipped by the sensor
 HIGHLIGHT_SMOOTH = 2.0   # frame pixels over which a highlight's added light is smooth
 HIGHLIGHT_FLOOR = 150.0  # a highlight's every channel is at least this bright (it is near white)
@@ -158,7 +159,7 @@ class OcclusionMatte:
         for s in self.cfg.blurs:
             e = cv2.GaussianBlur(expected, (0, 0), s)
             d = err(e)
-            if d < 0.97 * best_err:
+            if d < CLEARLY_BETTER * best_err:
                 best, best_err = e, d
         return () if best is None else (best,)
 

@@ -13,20 +13,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from nm_core.geometry import homography_map
+from nm_core.geometry import homography_map, map_jacobian
 
 CHECK_STEP = 2     # marker pixels between the points where the map's stretch is checked
 STRETCH = 3.0      # a map cell stretched (or squeezed) this many times the homography's is broken
 GROW = 4           # marker pixels around a broken cell repaired with it
 FILL_SIGMAS = (4.0, 12.0, 36.0)   # widening blurs that fill the repaired offsets from the rest
-
-
-def _jacobian(m: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The four entries ``(dx/du, dx/dv, dy/du, dy/dv)`` of a map's Jacobian ``(h, w)`` each,
-    by central differences (one-sided at the border), float32."""
-    gy_x, gx_x = np.gradient(m[..., 0])
-    gy_y, gx_y = np.gradient(m[..., 1])
-    return gx_x, gy_x, gx_y, gy_y
 
 
 def relative_stretch(m: np.ndarray, H: np.ndarray, step: int = CHECK_STEP) -> tuple[np.ndarray, np.ndarray]:
@@ -37,8 +29,9 @@ def relative_stretch(m: np.ndarray, H: np.ndarray, step: int = CHECK_STEP) -> tu
     h, w = m.shape[:2]
     sub = m[::step, ::step].astype(np.float32)
     Hs = H @ np.diag([float(step), float(step), 1.0])          # the homography on the same grid
-    a, b, c, d = _jacobian(sub)
-    e, f, g, k = _jacobian(homography_map(Hs, *sub.shape[:2]))
+    J, JH = map_jacobian(sub), map_jacobian(homography_map(Hs, *sub.shape[:2]))
+    a, b, c, d = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
+    e, f, g, k = JH[..., 0, 0], JH[..., 0, 1], JH[..., 1, 0], JH[..., 1, 1]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         det_h = e * k - f * g
         # R = J_m J_H^-1, written out (J_H^-1 = [[k, -f], [-g, e]] / det_h)
