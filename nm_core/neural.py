@@ -3,9 +3,10 @@
 MarkerNet refines a start. The image is rectified by the start homography onto the
 marker's working grid, so that what is left for the network is a small, local residual
 (bending, a start a few pixels off) between two images at the same scale; the network's
-residual is then composed with the start at full resolution. The start is the caller's
-map (video tracking), a classical homography (``neural``), or the network's own global
-match, fitted by RANSAC (``neural-only``). Each further pass rectifies along the dense
+residual is then composed with the start at full resolution. The start is a classical
+homography (``neural``; in a video found in a window around the last frame's map), the last
+frame's map itself where there is no classical answer, or the network's own global match,
+fitted by RANSAC (``neural-only``). Each further pass rectifies along the dense
 map of the previous one, on a finer grid: the network's error is about the same number of
 working pixels at any grid size, so once the first pass has brought the residual within its
 reach, a pass at twice the size halves it in image pixels.
@@ -19,7 +20,9 @@ start therefore stays exact; a bend or a start that is off is fixed.
 """
 from __future__ import annotations
 
+import hashlib
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -34,6 +37,7 @@ from .geometry import (apply_homography, fit_homography, homography_map, inside,
                        is_plausible_homography, pixel_grid, rectify, resize_map, sample,
                        sample_replicate, scale_matrix)
 from .metrics import detail_error
+from .model.network import MarkerEncoding
 
 DEFAULT_WEIGHTS = "markernet_small.pt"
 
@@ -57,8 +61,9 @@ class NeuralConfig:
     """How ``NeuralMatcher`` refines and chooses.
 
     passes: the refinement passes (each rectifies along the previous answer).
-    warm_passes: the passes from a starting map (a video's last frame), which is already
-    close: RAFT's warm start, one pass of few iterations along it.
+    warm_passes: the passes when a video's last frame is known: the classical start is then
+    found in a window around it and is close, so half the iterations do (on FlyingMarkers
+    bends as well as the cold passes; the fine pass is what bends need, ``benchmarks/pass_sizes.py``).
     fit_margin, dense_margin: how much better (a share of the alignment error) the
     homography fitted to the network's map, and a dense map, must align than the simpler
     candidate to be chosen (``NeuralMatcher.select``; set on a FlyingMarkers validation set
@@ -66,11 +71,12 @@ class NeuralConfig:
     """
 
     passes: tuple[RefinePass, ...] = DEFAULT_PASSES
-    warm_passes: tuple[RefinePass, ...] = (RefinePass(1.0, 4),)
+    warm_passes: tuple[RefinePass, ...] = (RefinePass(1.0, 4), RefinePass(2.0, 2))
     fit_margin: float = 0.02
     dense_margin: float = 0.08
 
 
+ENCODINGS_KEPT = 8     # markers times pass sizes: a few markers tracked at once
 MAX_PASS_SIDE = 1024   # the all-pairs correlation grows with the fourth power of the side
 
 
@@ -148,6 +154,20 @@ class NeuralMatcher:
         if not config.passes or not config.warm_passes:
             raise ValueError("NeuralMatcher needs at least one refinement pass, cold and warm")
         self.config, self.name, self.start = config, name, start
+        self._encodings: OrderedDict[bytes, MarkerEncoding] = OrderedDict()
+
+    def encoding(self, marker: np.ndarray) -> MarkerEncoding:
+        """The network's encoding of a marker on a working grid ``(h, w, 3)``, kept for the
+        next frames: a video matches one marker to every frame, and the marker's half of the
+        network is about a third of a pass (``benchmarks/speed.py``)."""
+        key = repr(marker.shape).encode() + hashlib.blake2b(marker.tobytes(), digest_size=16).digest()
+        if key in self._encodings:
+            self._encodings.move_to_end(key)
+        else:
+            self._encodings[key] = self.model.encode_marker(to_tensor(marker, self.device))
+            if len(self._encodings) > ENCODINGS_KEPT:
+                self._encodings.popitem(last=False)
+        return self._encodings[key]
 
     @torch.no_grad()
     def global_homography(self, marker: np.ndarray, image: np.ndarray) -> np.ndarray | None:
@@ -187,7 +207,7 @@ class NeuralMatcher:
             mk, rect = resize_image(marker, size), rectify_along(image, prev, size)
         ident = torch.from_numpy(pixel_grid(h, w, np.float32)).permute(2, 0, 1)[None].to(self.device)
         out = self.model(to_tensor(mk, self.device), to_tensor(rect, self.device), ident,
-                         step.iters or self.model.cfg.iters)
+                         step.iters or self.model.cfg.iters, encoded=self.encoding(mk))
         delta = (out.maps[-1] - ident)[0].permute(1, 2, 0).cpu().numpy()
         vis = torch.sigmoid(out.visibility[-1][0, 0]).cpu().numpy()
         # The residual, upsampled to marker pixels, displaces where the start is read.
@@ -218,30 +238,31 @@ class NeuralMatcher:
         return best
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
-        """As every matcher; ``init`` is an optional ``(Hm, Wm, 2)`` starting map (warm start:
-        ``config.warm_passes`` refine along it where it is whole, else from its homography; the
-        classical answer, when configured, is then one more candidate). Without one, the
-        classical start is tried first when configured, then the network's global match."""
+        """As every matcher; ``init`` is an optional ``(Hm, Wm, 2)`` starting map (a video's
+        last frame). The classical start, when configured, is tried first (in a window around
+        ``init`` when given), then the network's global match. With ``init``, the cheaper
+        ``config.warm_passes`` refine: from the classical start where it finds the marker,
+        else along ``init`` itself.
+
+        Why not always along ``init``, as RAFT warm-starts: chained from frame to frame, the
+        network's small errors where the marker has little texture add up instead of being
+        measured again (on the video benchmark's bend the median error grew from 0.35 px to
+        1.6 px in 30 frames, the corners' to 25 px), while a fresh classical start each frame
+        bounds them (``docs/benchmarks.md``, MarkerNet in video)."""
         hm, wm = marker.shape[:2]
         H, W = image.shape[:2]
-        H0 = fit_homography(init) if init is not None else None
-        Hc = None
+        H0, m = None, None
         if self.start is not None:
             warm = init is not None and self.start.accepts_init
-            Hc = (self.start.match(marker, image, init=init) if warm else self.start.match(marker, image)).homography
+            H0 = (self.start.match(marker, image, init=init) if warm else self.start.match(marker, image)).homography
+        if H0 is None and init is not None and np.isfinite(init).all():
+            H0, m = fit_homography(init), init.astype(np.float32)
         if H0 is None:
-            H0 = Hc if Hc is not None else self.global_homography(marker, image)
+            H0 = self.global_homography(marker, image)
         if H0 is None:
             return Correspondence.failed(hm, wm)
-        starts, dense, m = [homography_map(H0, hm, wm)], [], None
-        if Hc is not None and H0 is not Hc:  # a warm start: the classical answer competes too
-            starts.append(homography_map(Hc, hm, wm))
-        passes = self.config.passes
-        if init is not None:
-            passes = self.config.warm_passes
-            if np.isfinite(init).all():   # along the last map itself, bends and all
-                m = init.astype(np.float32)
-        for step in passes:
+        starts, dense = [homography_map(H0, hm, wm)], []
+        for step in self.config.passes if init is None else self.config.warm_passes:
             m, conf = self.refine(marker, image, H0, m, step)
             dense.append(m)
         Hf = fit_homography(m, conf)

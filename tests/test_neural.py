@@ -241,3 +241,50 @@ def test_a_warm_start_refines_the_last_map_in_one_short_pass(monkeypatch):
     assert steps == list(neural.NeuralConfig().warm_passes)
     before, after = (pck(endpoint_error(x, p.map), p.valid, 1) for x in (last, c.map))
     assert after > before + 0.3, (before, after)
+
+
+def test_a_video_track_does_not_drift_when_each_frame_starts_from_the_last():
+    """Fed its own answer as the next frame's start, again and again, the network must not
+    pile its errors up: each frame's error is measured afresh from the classical start, so
+    the tenth answer is as good as the first."""
+    from dataclasses import replace
+
+    from nm_core.metrics import endpoint_error
+    from nm_core.synth.warps import WarpConfig
+
+    cfg = replace(config_for("none", (480, 640)), warp=WarpConfig(kinds=("tps",)))
+    p = make_pair(ImagePool("builtin:test"), cfg, 11, 0)
+    m = nm_core.load_matcher("neural")
+    err = lambda c: float(np.median(endpoint_error(c.map, p.map)[p.valid]))
+    cold = err(m.match(p.marker, p.image))
+    errs, last = [], p.map
+    for _ in range(10):
+        c = m.match(p.marker, p.image, init=last)
+        errs.append(err(c))
+        last = c.map
+    assert errs[-1] <= errs[0] + 0.05 and max(errs) <= 1.1 * cold + 0.05, (cold, errs)
+
+
+def test_the_marker_encoding_kept_between_frames_gives_the_same_answer(pair):
+    """A video reuses the marker's half of the network; the answer must be the one the whole
+    network gives, for every output it is read from."""
+    import torch
+
+    from nm_core.neural import NeuralMatcher
+
+    torch.manual_seed(0)
+    net = MarkerNet(TINY_MODEL).eval()
+    h, w = TINY_MODEL.work_size
+    marker, image = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
+    init = torch.rand(1, 2, h, w) * w
+    with torch.no_grad():
+        whole = net(marker, image, init, 3)
+        reused = net(marker, image, init, 3, encoded=net.encode_marker(marker))
+    for a, b in ((whole.maps[-1], reused.maps[-1]), (whole.visibility[-1], reused.visibility[-1])):
+        assert torch.allclose(a, b, atol=1e-4)
+    assert not torch.allclose(whole.maps[-1], net(marker, image, init, 3, encoded=net.encode_marker(image)).maps[-1])
+
+    m = NeuralMatcher(default_weights())
+    mk = np.ascontiguousarray(pair.marker[:64, :64])
+    assert m.encoding(mk) is m.encoding(mk.copy())        # kept by content, not by object
+    assert m.encoding(mk) is not m.encoding(mk[::-1].copy())

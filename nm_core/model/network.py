@@ -29,6 +29,17 @@ class MarkerNetOutput:
     match_logits: torch.Tensor
 
 
+@dataclass
+class MarkerEncoding:
+    """What MarkerNet computes from the marker alone, reusable for every image it is matched
+    to at the same working size: features ``(B, D, h, w)``, the GRU's initial hidden state
+    and its context ``(B, C, h, w)`` (at 1/8 of the marker's working resolution)."""
+
+    features: torch.Tensor
+    hidden: torch.Tensor
+    context: torch.Tensor
+
+
 def identity_map(b: int, h: int, w: int, image_hw: tuple[int, int], device) -> torch.Tensor:
     """The marker grid ``(b, 2, h, w)`` stretched over an image of ``image_hw``."""
     H, W = image_hw
@@ -76,19 +87,29 @@ class MarkerNet(nn.Module):
         self.update = UpdateBlock(corr_dim, cfg.hidden_dim, cfg.context_dim)
         self.init_vis = nn.Conv2d(1, 1, 1)
 
+    def encode_marker(self, marker: torch.Tensor) -> MarkerEncoding:
+        """marker ``(B, 3, Hm, Wm)`` in [0, 1] -> its encoding (see ``MarkerEncoding``)."""
+        h, ctx = self.cnet(marker).split([self.cfg.hidden_dim, self.cfg.context_dim], 1)
+        return MarkerEncoding(self.fnet(marker), torch.tanh(h), torch.relu(ctx))
+
     def forward(self, marker: torch.Tensor, image: torch.Tensor, init: torch.Tensor | None = None,
-                iters: int | None = None) -> MarkerNetOutput:
+                iters: int | None = None, encoded: MarkerEncoding | None = None) -> MarkerNetOutput:
         """marker ``(B, 3, Hm, Wm)``, image ``(B, 3, Hi, Wi)`` in [0, 1], sides multiples of 8;
-        init: optional ``(B, 2, Hm, Wm)`` starting map in image pixels."""
+        init: optional ``(B, 2, Hm, Wm)`` starting map in image pixels; encoded: the marker's
+        ``encode_marker``, when already computed (a video matches one marker to every frame)."""
         cfg = self.cfg
         iters = cfg.iters if iters is None else iters
         B, _, Hm, Wm = marker.shape
         Hi, Wi = image.shape[-2:]
-        fm, fi = self.fnet(torch.cat([marker, image], 0)).split(B, 0) if marker.shape == image.shape \
-            else (self.fnet(marker), self.fnet(image))
+        if encoded is not None:
+            fm, h, ctx = encoded.features, encoded.hidden, encoded.context
+            fi = self.fnet(image)
+        else:
+            fm, fi = self.fnet(torch.cat([marker, image], 0)).split(B, 0) if marker.shape == image.shape \
+                else (self.fnet(marker), self.fnet(image))
+            h, ctx = self.cnet(marker).split([cfg.hidden_dim, cfg.context_dim], 1)
+            h, ctx = torch.tanh(h), torch.relu(ctx)
         corr = CorrPyramid(fm, fi, cfg.corr_levels, cfg.corr_radius)
-        h, ctx = self.cnet(marker).split([cfg.hidden_dim, cfg.context_dim], 1)
-        h, ctx = torch.tanh(h), torch.relu(ctx)
 
         ident = identity_map(B, Hm, Wm, (Hi, Wi), marker.device)
         ident8 = to_eighth(ident)
