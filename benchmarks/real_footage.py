@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shlex
 import subprocess
 import sys
 import time
@@ -120,9 +121,14 @@ def ad_picture() -> np.ndarray:
     return np.ascontiguousarray(skimage.data.astronaut())
 
 
+OPTIONS: list[str] = []   # further options of insert-ad and propagate (--options)
+
+
 def cli(*args, method: str | None) -> float:
     """Run a markeredit command; returns its wall time in seconds."""
     extra = ["--method", method] if method else []
+    if args[0] != "track":
+        extra += OPTIONS
     t = time.perf_counter()
     subprocess.run([sys.executable, "-m", "markeredit", *map(str, args), *extra, "--overwrite", "--quiet"],
                    check=True, stdout=subprocess.DEVNULL)
@@ -297,7 +303,10 @@ def main() -> None:
     ap.add_argument("--clips", default=None, help="comma-separated clip names (default: every .mp4)")
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames of each clip")
     ap.add_argument("--method", default=None, help="markeredit --method (default: the CLI's default)")
+    ap.add_argument("--options", default="", help="further options of insert-ad and propagate, "
+                    "as one string (e.g. \"--occlusion-check off\")")
     a = ap.parse_args()
+    OPTIONS[:] = shlex.split(a.options)
     data, out = Path(a.data), Path(a.out)
     clips = sorted(data.glob("*.mp4")) if a.clips is None else [data / c for c in a.clips.split(",")]
     clips = [c for c in clips if c.is_file()]

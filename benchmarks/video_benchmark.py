@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import subprocess
 import sys
 import time
@@ -269,7 +270,10 @@ def main() -> None:
     ap.add_argument("--method", default="sift-h+flow")
     ap.add_argument("--out", default="data/video_bench")
     ap.add_argument("--variants", help="comma-separated subset of " + ",".join(v.name for v in VARIANTS))
+    ap.add_argument("--options", default="", help="further options of insert-ad, as one string "
+                    "(e.g. \"--occlusion-check off\")")
     args = ap.parse_args()
+    options = shlex.split(args.options)
     out = Path(args.out)
     photos = dict(zip(("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"), _skimage_photos("test")))
     poster = cv2.resize(photos["astronaut"], (MW, MH), interpolation=cv2.INTER_AREA)
@@ -291,7 +295,7 @@ def main() -> None:
         for k, extra in enumerate(((), *v.extra)):
             name = "insert.mp4" if not extra else f"insert_{k}.mp4"
             secs = run_cli("insert-ad", d / "video.mp4", "--marker", d / "poster.png", "--ad", d / "ad.png",
-                           "-o", d / name, "--method", args.method, "--overwrite", "--quiet", *extra,
+                           "-o", d / name, "--method", args.method, "--overwrite", "--quiet", *options, *extra,
                            *(("--debug", d / "debug.mp4") if not extra else ()))
             r = score(d / name, d, corners, vis, secs)
             r["track_fps"] = len(frames) / tsecs

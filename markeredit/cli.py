@@ -73,6 +73,10 @@ def _video_out(p: argparse.ArgumentParser) -> None:
                    help="give the insert the light the marker is under (default on)")
     p.add_argument("--occlusion", default="on", choices=("on", "off"),
                    help="keep what covers the marker in front of the insert (default on)")
+    p.add_argument("--occlusion-check", default="network", choices=("network", "off"),
+                   help="network: MarkerNet's visibility must confirm what the occlusion matte finds "
+                        "covering the marker, asked only in frames where it finds something (default); "
+                        "off: the matte alone")
     p.add_argument("--motion-blur", default="on", choices=("on", "off"),
                    help="blur the insert as the frame blurs the moving marker (default on)")
     p.add_argument("--grain", default="off", choices=("on", "off"),
@@ -206,8 +210,11 @@ def _report(a, verb: str, visible: list[int], frames: int, output: str) -> int:
 def _render_options(a):
     from .options import RenderOptions
 
+    from .occlusion import NetworkJudge
+
+    judge = NetworkJudge(a.weights, a.device) if a.occlusion == "on" and a.occlusion_check == "network" else None
     return RenderOptions(planar=a.planar, relight=a.relight == "on", occlusion=a.occlusion == "on",
-                         motion_blur=a.motion_blur == "on", grain=a.grain == "on")
+                         motion_blur=a.motion_blur == "on", grain=a.grain == "on", judge=judge)
 
 
 def _exports(a) -> tuple[str, ...]:

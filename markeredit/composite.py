@@ -16,7 +16,7 @@ from nm_core.synth.photometric import motion_blur
 
 from .light import Light, estimate_light
 from .motionblur import blur_length
-from .occlusion import OcclusionMatte, channel_max, finite_points
+from .occlusion import Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
 from .warpmap import untangle
 
@@ -137,10 +137,18 @@ class Composited:
     matte: np.ndarray | None = None
 
 
+# Frame pixels of motion blur from which what the matte finds needs the judge's confirmation:
+# blur is what it most often takes for cover (the street sign's fast pans), while a sharp
+# frame's blobs are plainly not the print, and there the network finds less of a real occluder
+# than the matte does (on the occluded variant, asked in every frame, it cost 0.17 dB over the
+# occluders and two thirds of the speed; `benchmarks/video_benchmark.py --options`).
+CHECKED_BLUR = 1.5
+
+
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
               occlusion: OcclusionMatte | None = None, motion: tuple[float, float] | None = None,
-              grain: bool = False) -> Composited:
+              grain: bool = False, judge: Judge | None = None) -> Composited:
     """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
 
     Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
@@ -150,7 +158,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     stays in front of the layer (see ``occlusion.OcclusionMatte``); with ``motion`` (the
     marker's displacement in frame pixels since the last frame), the layer gets the motion
     blur the frame shows on the marker (see ``blur_length``); with ``grain``, the frame's
-    noise, measured on the marker, is added to the layer.
+    noise, measured on the marker, is added to the layer; ``judge`` gives the matte a second
+    opinion (see ``occlusion.Judge``) in frames blurred by ``CHECKED_BLUR`` or more.
     """
     if not state.visible or state.alpha <= 0:
         if occlusion is not None:
@@ -203,6 +212,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
             variants: tuple[np.ndarray, ...] = ()
+            L = 0.0
             if motion is not None:
                 L = blur_length(roi, expected, clean, motion)
                 angle = float(np.arctan2(motion[1], motion[0]))
@@ -220,8 +230,12 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     a = ab
             if occlusion is not None:
                 # judged on the marker itself: the pixels beyond its outline are half background
+                second = None
+                if judge is not None and L >= CHECKED_BLUR:
+                    m = state.map if state.map is not None else homography_map(state.homography, hm, wm)
+                    second = lambda: judge.visibility(marker, frame, m)
                 matte = occlusion(roi, expected, np.where((border >= 0)[..., None], p, np.nan),
-                                  confidence=conf, variants=variants)
+                                  confidence=conf, variants=variants, judge=second)
             if relight:
                 col = light(col)
             if grain:

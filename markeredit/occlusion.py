@@ -17,7 +17,8 @@ an uncovered surface must not count:
 
 What is left must also behave like a real occluder (in a video): it comes in over the
 marker's outline (or the frame's edge) and persists, moving on from where it was; a blob that
-appears in the middle of the surface and blinks out again is dropped. When unsure, the edit
+appears in the middle of the surface and blinks out again is dropped. Where a second opinion
+is given (``Judge``: MarkerNet's visibility head), a blob it sees none of covered is dropped. When unsure, the edit
 shows: a missed fingertip is a small flaw, an eaten edit a ruined shot. The matte's holes are
 filled (an occluder that happens to look like the marker under it), and it is kept stable by
 hysteresis: a marker pixel covered in the last frame needs less evidence to stay covered, so
@@ -25,10 +26,16 @@ the border does not flicker, and nothing trails a moving occluder (no averaging 
 """
 from __future__ import annotations
 
+import os
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
+
+from nm_core.correspondence import VISIBLE
+from nm_core.geometry import sample
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,33 @@ class OcclusionConfig:
     persist: float = 0.1    # share of a blob over last frame's matte that makes it the same occluder
     join: int = 8           # frame pixels between a blob and a kept one that make it part of it
     unsure: float = 0.4     # track confidence below which the tolerance doubles (linearly from 1)
+    confirm: float = 0.05   # share of a covered blob the judge must see hidden for it to stay
+
+
+class Judge(Protocol):
+    """A second opinion on what covers the marker (``nm_core.NeuralMatcher`` is one: its
+    visibility head, trained on occluders pasted over markers)."""
+
+    def visibility(self, marker: np.ndarray, image: np.ndarray, m: np.ndarray) -> np.ndarray:
+        """How visible ``(Hm, Wm)`` in [0, 1] each pixel of ``marker`` is in ``image``,
+        where the map ``m`` ``(Hm, Wm, 2)`` puts it."""
+
+
+class NetworkJudge:
+    """MarkerNet as the matte's second opinion (a ``Judge``), loaded when first asked, so
+    that footage in which the matte finds nothing to check never loads torch or the weights.
+    weights: a MarkerNet checkpoint (default: the shipped weights); device: where it runs."""
+
+    def __init__(self, weights: str | os.PathLike | None = None, device: str = "cpu"):
+        self.weights, self.device = weights, device
+        self._network = None
+
+    def visibility(self, marker: np.ndarray, image: np.ndarray, m: np.ndarray) -> np.ndarray:
+        if self._network is None:
+            from nm_core.neural import NeuralMatcher   # torch loads only when a check is needed
+
+            self._network = NeuralMatcher(self.weights, device=self.device, name="occlusion check")
+        return self._network.visibility(marker, image, m)
 
 
 def channel_max(a: np.ndarray) -> np.ndarray:
@@ -208,14 +242,35 @@ class OcclusionMatte:
             keep = grown
         return keep[lab].astype(np.uint8), touches[lab]
 
+    def _confirmed(self, core: np.ndarray, p: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+        """The blobs of ``core`` ``(h, w)`` uint8 that the judge also sees covered: at least
+        ``confirm`` of each (pieces within ``join`` pixels counted as one occluder) below
+        ``VISIBLE`` in ``visibility`` ``(Hm, Wm)``, read at the marker coordinates ``p``.
+
+        The network finds under half of a real occluder's pixels, so it cannot draw the
+        matte; but where it sees none of a blob covered, the blob is what the camera did to an
+        uncovered print (on the street sign's fast pans, a fifth of the surface; 0 of it seen
+        covered by the network, ``benchmarks/visibility.py``)."""
+        hidden = sample(visibility.astype(np.float32), p, border_value=1.0) < VISIBLE
+        near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * self.cfg.join + 1, 2 * self.cfg.join + 1))
+        n, lab = cv2.connectedComponents(cv2.dilate(core, near), connectivity=8)
+        lab = np.where(core > 0, lab, 0)
+        area = np.bincount(lab.ravel(), minlength=n)
+        keep = np.bincount(lab[hidden], minlength=n) >= self.cfg.confirm * np.maximum(area, 1)
+        keep[0] = False
+        return keep[lab].astype(np.uint8)
+
     def __call__(self, frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray, confidence: np.ndarray | None = None,
-                 variants: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+                 variants: tuple[np.ndarray, ...] = (),
+                 judge: Callable[[], np.ndarray] | None = None) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
         confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
         variants: other blurs of ``expected`` the frame may show here and there (a motion-
-        blurred frame's surface blurs unevenly as it turns or bends).
+        blurred frame's surface blurs unevenly as it turns or bends); judge: the marker's
+        visibility ``(Hm, Wm)`` from a second opinion (see ``Judge``), asked for only when
+        something is found to cover the marker.
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         if self.grey:
@@ -264,6 +319,8 @@ class OcclusionMatte:
         if not (self.still or self.fresh):
             core, coming = self._entered(core, on, was, on & self.coming[cy, cx])
         self.fresh = False
+        if judge is not None and core.any():
+            core = self._confirmed(core, p, judge())
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)

@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .occlusion import Judge
 
 
 def cores() -> int:
@@ -18,7 +22,9 @@ class RenderOptions:
 
     planar: through the homography only, ignoring the dense map's bends; relight: the layer
     takes the light the frame shows on the marker; occlusion: what covers the marker stays in
-    front; motion_blur: the layer blurs as the marker does; grain: the frame's noise is added.
+    front; motion_blur: the layer blurs as the marker does; grain: the frame's noise is added;
+    judge: a second opinion on what the occlusion matte finds covered (``occlusion.Judge``,
+    such as MarkerNet), or None for the matte alone.
     """
 
     planar: bool = False
@@ -26,6 +32,7 @@ class RenderOptions:
     occlusion: bool = True
     motion_blur: bool = True
     grain: bool = False
+    judge: Judge | None = None
 
 
 PASTE = RenderOptions(planar=True, relight=False, occlusion=False, motion_blur=False)   # exactly as drawn

@@ -65,7 +65,8 @@ class Renderer:
             motion = marker_motion(self.last[k], s, hw) if opt.motion_blur else None
             self.last[k] = s
             d = composite(out if stack else frame, surface.layer, s, opt.planar, marker=surface.marker, relight=opt.relight,
-                          occlusion=self.mattes[k] if opt.occlusion else None, motion=motion, grain=opt.grain)
+                          occlusion=self.mattes[k] if opt.occlusion else None, motion=motion, grain=opt.grain,
+                          judge=opt.judge)
             out = d.frame
             drawn.append(d)
             if view is not None:

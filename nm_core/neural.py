@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from .correspondence import VISIBLE, Correspondence, Matcher
-from .geometry import (apply_homography, fit_homography, homography_map, inside,
+from .geometry import (OFF_IMAGE, apply_homography, fit_homography, homography_map, inside,
                        is_plausible_homography, pixel_grid, rectify, resize_map, sample,
                        sample_replicate, scale_matrix)
 from .metrics import detail_error
@@ -64,6 +64,8 @@ class NeuralConfig:
     warm_passes: the passes when a video's last frame is known: the classical start is then
     found in a window around it and is close, so half the iterations do (on FlyingMarkers
     bends as well as the cold passes; the fine pass is what bends need, ``benchmarks/pass_sizes.py``).
+    judge_passes: the passes, each along another method's map, whose visibility outputs
+    together say what is hidden (``visibility``).
     fit_margin, dense_margin: how much better (a share of the alignment error) the
     homography fitted to the network's map, and a dense map, must align than the simpler
     candidate to be chosen (``NeuralMatcher.select``; set on a FlyingMarkers validation set
@@ -74,6 +76,7 @@ class NeuralConfig:
     warm_passes: tuple[RefinePass, ...] = (RefinePass(1.0, 4), RefinePass(2.0, 2))
     fit_margin: float = 0.02
     dense_margin: float = 0.08
+    judge_passes: tuple[RefinePass, ...] = (RefinePass(1.0, 4), RefinePass(2.0, 2))
 
 
 ENCODINGS_KEPT = 8     # markers times pass sizes: a few markers tracked at once
@@ -216,6 +219,19 @@ class NeuralMatcher:
         m = sample_replicate(prev, p) if prev is not None else apply_homography(H0, p)
         conf = cv2.resize(vis, (wm, hm), interpolation=cv2.INTER_LINEAR)
         return m.astype(np.float32), conf
+
+    def visibility(self, marker: np.ndarray, image: np.ndarray, m: np.ndarray) -> np.ndarray:
+        """How visible ``(Hm, Wm)`` in [0, 1] each marker pixel is in ``image`` where the
+        map ``m`` ``(Hm, Wm, 2)`` puts it (NaN: off the image): the least of the visibility
+        head's outputs after each of ``config.judge_passes`` along it. A second opinion for the
+        occlusion matte (``markeredit.occlusion.Judge``), whatever matcher made the map.
+
+        Hidden for either pass: each alone misses some occluders entirely (a solid disk over
+        a FlyingMarkers marker: 0 of it hidden after the coarse pass on two pairs in five, 6-21%
+        after the fine pass on two others; at least half of it for both together on all five),
+        and a hidden pixel too many only keeps a blob the matte found."""
+        m = np.where(np.isfinite(m), m, OFF_IMAGE).astype(np.float32)
+        return np.minimum.reduce([self.refine(marker, image, None, m, step)[1] for step in self.config.judge_passes])
 
     def select(self, marker: np.ndarray, image: np.ndarray, mask: np.ndarray,
                starts: list[np.ndarray], fitted: list[np.ndarray], dense: list[np.ndarray]

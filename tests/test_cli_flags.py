@@ -207,3 +207,14 @@ def test_sfm_trains_on_the_given_reconstruction(tmp_path):
     r = run_cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run2", "--sfm", tmp_path / "bare",
                 "--quiet")
     assert r.returncode == 1 and str(tmp_path / "bare" / "images") in r.stderr, r.stderr
+
+
+def test_the_occlusion_check_is_the_network_unless_turned_off():
+    """insert-ad and propagate have MarkerNet confirm the matte by default; `--occlusion-check
+    off` (or no matte at all) leaves the matte alone."""
+    from markeredit.cli import _render_options, build_parser
+
+    base = ["insert-ad", "v.mp4", "--marker", "m.png", "--ad", "a.png", "-o", "o.mp4"]
+    judge = lambda *extra: _render_options(build_parser().parse_args([*base, *extra])).judge
+    assert hasattr(judge(), "visibility")
+    assert judge("--occlusion-check", "off") is None and judge("--occlusion", "off") is None

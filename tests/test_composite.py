@@ -101,3 +101,54 @@ def test_no_rim_of_the_marker_is_left_round_the_insert():
     # the whole poster is replaced: nothing purple within two pixels of the outline
     near = cv2.dilate(rim.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     assert np.abs(out.astype(float) - twin)[near].max(-1).mean() < 6
+
+
+def test_a_second_opinion_drops_what_it_sees_uncovered_and_is_asked_only_when_needed():
+    """The matte's blobs stay only where the judge sees some of them covered (the network
+    finds part of a real occluder, and none of what blur or glare do to a print); a frame
+    where the matte finds nothing costs no second opinion."""
+    from markeredit.occlusion import OcclusionMatte
+
+    marker = make_poster(np.random.default_rng(3), 120, 160).astype(np.float32)
+    frame = marker.copy()
+    frame[20:60, 20:60] = (205, 150, 120)       # two blobs plainly not the print
+    frame[70:110, 100:150] = (30, 200, 40)
+    p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
+    vis = np.ones((120, 160), np.float32)
+    vis[30:40, 30:40] = 0.1                     # the judge sees a part of the first covered
+    asked = []
+    judge = lambda v: lambda: (asked.append(1), v)[1]
+    run = lambda j: OcclusionMatte((120, 160), still=True)(frame, marker, p, judge=j)
+    alone, checked = run(None), run(judge(vis))
+    assert alone[25:55, 25:55].mean() > 0.9 and alone[75:105, 105:145].mean() > 0.9
+    assert checked[25:55, 25:55].mean() > 0.9 and checked[75:105, 105:145].mean() < 0.01
+    assert OcclusionMatte((120, 160), still=True)(marker, marker, p, judge=judge(vis)).max() == 0
+    assert len(asked) == 1
+
+
+def test_the_shipped_network_sees_an_occluder_and_not_a_blurred_print():
+    """The second opinion insert-ad asks for by default: along the right map, MarkerNet's
+    visibility marks most of a pasted occluder hidden and a motion-blurred, unevenly lit print
+    seen."""
+    import cv2
+
+    from nm_core.correspondence import VISIBLE
+    from nm_core.neural import NeuralMatcher
+    from nm_core.synth import ImagePool, make_pair
+    from nm_core.synth.flyingmarkers import config_for
+
+    judge = NeuralMatcher()
+    for seed, index in ((5, 1), (3, 0), (9, 4)):
+        p = make_pair(ImagePool("builtin:test"), config_for("none", (480, 640)), seed, index)
+        hm, wm = p.marker.shape[:2]
+        cx, cy = (float(v) for v in p.map[hm // 2, wm // 2])
+        covered = p.image.copy()
+        cv2.circle(covered, (int(cx), int(cy)), 40, (200, 140, 120), -1)
+        hidden = np.linalg.norm(p.map - [cx, cy], axis=-1) < 30
+        vis = judge.visibility(p.marker, covered, p.map)
+        k = np.full((1, 9), 1 / 9, np.float32)
+        lit = cv2.filter2D(p.image, -1, k) * np.linspace(0.7, 1.2, p.image.shape[1])[None, :, None]
+        seen = judge.visibility(p.marker, np.clip(lit, 0, 255).astype(np.uint8), p.map)
+        # (on one of the three, 5% of the print's darker side is taken for hidden: a hidden
+        # pixel too many only keeps a blob the matte found)
+        assert (vis[hidden] < VISIBLE).mean() > 0.3 and (seen[p.valid] < VISIBLE).mean() < 0.1, (seed, index)
