@@ -162,7 +162,7 @@ class NeuralMatcher:
     def encoding(self, marker: np.ndarray) -> MarkerEncoding:
         """The network's encoding of a marker on a working grid ``(h, w, 3)``, kept for the
         next frames: a video matches one marker to every frame, and the marker's half of the
-        network is about a third of a pass (``benchmarks/speed.py``)."""
+        network is about a third of a pass (``docs/benchmarks.md``, MarkerNet in video)."""
         key = repr(marker.shape).encode() + hashlib.blake2b(marker.tobytes(), digest_size=16).digest()
         if key in self._encodings:
             self._encodings.move_to_end(key)
