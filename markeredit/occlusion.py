@@ -73,6 +73,8 @@ class NetworkJudge:
     weights: a MarkerNet checkpoint (default: the shipped weights); device: where it runs."""
 
     def __init__(self, weights: str | os.PathLike | None = None, device: str = "cpu"):
+        if weights is not None and not os.path.isfile(weights):   # said now, not mid-video
+            raise ValueError(f"{weights}: no such weights file")
         self.weights, self.device = weights, device
         self._network = None
 

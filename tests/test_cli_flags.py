@@ -218,3 +218,5 @@ def test_the_occlusion_check_is_the_network_unless_turned_off():
     judge = lambda *extra: _render_options(build_parser().parse_args([*base, *extra])).judge
     assert hasattr(judge(), "visibility")
     assert judge("--occlusion-check", "off") is None and judge("--occlusion", "off") is None
+    with pytest.raises(ValueError, match="no such weights file"):    # before any frame, not mid-video
+        judge("--weights", "/nonexistent/best.pt")
