@@ -75,8 +75,8 @@ def _video_out(p: argparse.ArgumentParser) -> None:
                    help="keep what covers the marker in front of the insert (default on)")
     p.add_argument("--occlusion-check", default="network", choices=("network", "off"),
                    help="network: MarkerNet's visibility must confirm what the occlusion matte finds "
-                        "covering the marker, asked only in frames where it finds something (default); "
-                        "off: the matte alone")
+                        "covering the marker (in a sharp frame, what does not reach its outline), asked "
+                        "only when the matte finds something (default); off: the matte alone")
     p.add_argument("--motion-blur", default="on", choices=("on", "off"),
                    help="blur the insert as the frame blurs the moving marker (default on)")
     p.add_argument("--grain", default="off", choices=("on", "off"),

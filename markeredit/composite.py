@@ -137,11 +137,12 @@ class Composited:
     matte: np.ndarray | None = None
 
 
-# Frame pixels of motion blur from which what the matte finds needs the judge's confirmation:
-# blur is what it most often takes for cover (the street sign's fast pans), while a sharp
-# frame's blobs are plainly not the print, and there the network finds less of a real occluder
-# than the matte does (on the occluded variant, asked in every frame, it cost 0.17 dB over the
-# occluders and two thirds of the speed; `benchmarks/video_benchmark.py --options`).
+# Frame pixels of motion blur from which every blob the matte finds needs the judge's
+# confirmation: blur is what it most often takes for cover (the street sign's fast pans). In a
+# sharp frame only blobs away from the outline are asked about: what crosses it there is plainly
+# in front, and the network finds less of a sharp occluder than the matte (asked about every
+# blob of the occluded variant, it cost 0.17 dB over the occluders;
+# `benchmarks/video_benchmark.py --options`).
 CHECKED_BLUR = 1.5
 
 
@@ -159,7 +160,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     marker's displacement in frame pixels since the last frame), the layer gets the motion
     blur the frame shows on the marker (see ``blur_length``); with ``grain``, the frame's
     noise, measured on the marker, is added to the layer; ``judge`` gives the matte a second
-    opinion (see ``occlusion.Judge``) in frames blurred by ``CHECKED_BLUR`` or more.
+    opinion (see ``occlusion.Judge``): on every blob in frames blurred by ``CHECKED_BLUR`` or
+    more, else on those inside the surface.
     """
     if not state.visible or state.alpha <= 0:
         if occlusion is not None:
@@ -231,11 +233,12 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             if occlusion is not None:
                 # judged on the marker itself: the pixels beyond its outline are half background
                 second = None
-                if judge is not None and L >= CHECKED_BLUR:
+                if judge is not None:
                     m = state.map if state.map is not None else homography_map(state.homography, hm, wm)
                     second = lambda: judge.visibility(marker, frame, m)
                 matte = occlusion(roi, expected, np.where((border >= 0)[..., None], p, np.nan),
-                                  confidence=conf, variants=variants, judge=second)
+                                  confidence=conf, variants=variants, judge=second,
+                                  judge_every=L >= CHECKED_BLUR)
             if relight:
                 col = light(col)
             if grain:

@@ -18,7 +18,8 @@ an uncovered surface must not count:
 What is left must also behave like a real occluder (in a video): it comes in over the
 marker's outline (or the frame's edge) and persists, moving on from where it was; a blob that
 appears in the middle of the surface and blinks out again is dropped. Where a second opinion
-is given (``Judge``: MarkerNet's visibility head), a blob it sees none of covered is dropped. When unsure, the edit
+is given (``Judge``: MarkerNet's visibility head), a blob it sees none of covered is dropped (in
+a sharp frame, only blobs that do not reach the outline are asked about). When unsure, the edit
 shows: a missed fingertip is a small flaw, an eaten edit a ruined shot. The matte's holes are
 filled (an occluder that happens to look like the marker under it), and it is kept stable by
 hysteresis: a marker pixel covered in the last frame needs less evidence to stay covered, so
@@ -244,35 +245,48 @@ class OcclusionMatte:
             keep = grown
         return keep[lab].astype(np.uint8), touches[lab]
 
-    def _confirmed(self, core: np.ndarray, p: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+    def _confirmed(self, core: np.ndarray, on: np.ndarray, p: np.ndarray,
+                   judge: Callable[[], np.ndarray], every: bool) -> np.ndarray:
         """The blobs of ``core`` ``(h, w)`` uint8 that the judge also sees covered: at least
         ``confirm`` of each (pieces within ``join`` pixels counted as one occluder) below
-        ``VISIBLE`` in ``visibility`` ``(Hm, Wm)``, read at the marker coordinates ``p``.
+        ``VISIBLE`` in the judge's visibility ``(Hm, Wm)``, read at the marker coordinates
+        ``p``. every: each blob is asked about (a blurred frame); else only those away from the
+        outline (``rim``), as what crosses it in a sharp frame is plainly something in front.
 
         The network finds under half of a real occluder's pixels, so it cannot draw the
         matte; but where it sees none of a blob covered, the blob is what the camera did to an
         uncovered print (on the street sign's fast pans, a fifth of the surface; 0 of it seen
         covered by the network, ``benchmarks/visibility.py``)."""
-        hidden = sample(visibility.astype(np.float32), p, border_value=1.0) < VISIBLE
         near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * self.cfg.join + 1, 2 * self.cfg.join + 1))
         n, lab = cv2.connectedComponents(cv2.dilate(core, near), connectivity=8)
         lab = np.where(core > 0, lab, 0)
+        asked = np.ones(n, bool)
+        if not every:
+            r = self.cfg.rim
+            disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            inner = cv2.erode(on.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+            asked = np.bincount(lab[on & ~inner.astype(bool)], minlength=n) == 0
+        asked[0] = False
+        if not asked.any():
+            return core
+        hidden = sample(judge().astype(np.float32), p, border_value=1.0) < VISIBLE
         area = np.bincount(lab.ravel(), minlength=n)
-        keep = np.bincount(lab[hidden], minlength=n) >= self.cfg.confirm * np.maximum(area, 1)
+        keep = ~asked | (np.bincount(lab[hidden], minlength=n) >= self.cfg.confirm * np.maximum(area, 1))
         keep[0] = False
         return keep[lab].astype(np.uint8)
 
     def __call__(self, frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray, confidence: np.ndarray | None = None,
                  variants: tuple[np.ndarray, ...] = (),
-                 judge: Callable[[], np.ndarray] | None = None) -> np.ndarray:
+                 judge: Callable[[], np.ndarray] | None = None, judge_every: bool = True) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
         confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
         variants: other blurs of ``expected`` the frame may show here and there (a motion-
         blurred frame's surface blurs unevenly as it turns or bends); judge: the marker's
         visibility ``(Hm, Wm)`` from a second opinion (see ``Judge``), asked for only when
-        something is found to cover the marker.
+        something is found to cover the marker; judge_every: about every blob found, else only
+        about those away from the outline (see ``_confirmed``).
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         if self.grey:
@@ -322,7 +336,7 @@ class OcclusionMatte:
             core, coming = self._entered(core, on, was, on & self.coming[cy, cx])
         self.fresh = False
         if judge is not None and core.any():
-            core = self._confirmed(core, p, judge())
+            core = self._confirmed(core, on, p, judge, judge_every)
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)

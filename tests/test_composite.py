@@ -152,3 +152,26 @@ def test_the_shipped_network_sees_an_occluder_and_not_a_blurred_print():
         # (on one of the three, 5% of the print's darker side is taken for hidden: a hidden
         # pixel too many only keeps a blob the matte found)
         assert (vis[hidden] < VISIBLE).mean() > 0.3 and (seen[p.valid] < VISIBLE).mean() < 0.1, (seed, index)
+
+
+def test_in_a_sharp_frame_only_what_appears_inside_the_surface_is_checked():
+    """Something crossing the outline of a sharp frame is plainly in front and needs no second
+    opinion (the network finds less of a sharp occluder than the matte); a blob inside the
+    surface, away from the outline, is still checked."""
+    from markeredit.occlusion import OcclusionMatte
+
+    marker = make_poster(np.random.default_rng(4), 120, 160).astype(np.float32)
+    frame = marker.copy()
+    frame[60:120, 0:40] = (205, 150, 120)       # over the lower left edge: a hand coming in
+    frame[30:70, 90:130] = (30, 200, 40)        # inside the surface
+    p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
+    asked = []
+    seen = lambda: (asked.append(1), np.ones((120, 160), np.float32))[1]
+    run = lambda f, every: OcclusionMatte((120, 160), still=True)(f, marker, p, judge=seen, judge_every=every)
+    sharp = run(frame, False)
+    assert sharp[70:115, 5:35].mean() > 0.9 and sharp[35:65, 95:125].mean() < 0.01 and len(asked) == 1
+    blurred = run(frame, True)
+    assert blurred.max() == 0 and len(asked) == 2
+    edge_only = frame.copy()
+    edge_only[30:70, 90:130] = marker[30:70, 90:130]
+    assert run(edge_only, False)[70:115, 5:35].mean() > 0.9 and len(asked) == 2   # nothing to ask
