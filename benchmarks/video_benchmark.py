@@ -182,6 +182,15 @@ def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: 
     return {"frames": n}
 
 
+def scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The benchmark's pictures, from scikit-image's photos: the poster ``(MH, MW, 3)``, the ad,
+    the backdrop the camera pans over and the occluders' texture."""
+    photos = dict(zip(("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"), _skimage_photos("test")))
+    poster = cv2.resize(photos["astronaut"], (MW, MH), interpolation=cv2.INTER_AREA)
+    backdrop = cv2.resize(photos["rocket"], (1100, 735), interpolation=cv2.INTER_CUBIC)
+    return poster, photos["coffee"], backdrop, photos["chelsea"]
+
+
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     d = (a.astype(np.float64) - b)[mask]
     mse = float((d ** 2).mean())
@@ -275,16 +284,13 @@ def main() -> None:
     args = ap.parse_args()
     options = shlex.split(args.options)
     out = Path(args.out)
-    photos = dict(zip(("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"), _skimage_photos("test")))
-    poster = cv2.resize(photos["astronaut"], (MW, MH), interpolation=cv2.INTER_AREA)
-    ad = photos["coffee"]
-    backdrop = cv2.resize(photos["rocket"], (1100, 735), interpolation=cv2.INTER_CUBIC)
+    poster, ad, backdrop, texture = scene()
     rows = []
     for v in VARIANTS:
         if args.variants and v.name not in args.variants.split(","):
             continue
         d = out / v.name
-        render_pair(v, args.frames, d, poster, ad, backdrop, photos["chelsea"])
+        render_pair(v, args.frames, d, poster, ad, backdrop, texture)
         nm_core.save_image(d / "poster.png", poster)
         nm_core.save_image(d / "ad.png", ad)
         tsecs = run_cli("track", d / "video.mp4", "--marker", d / "poster.png", "-o", d / "track.json",

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 import nm_core
@@ -32,9 +31,8 @@ from markeredit.render import Renderer, Surface
 from markeredit.video import read_frames
 from nm_core.correspondence import VISIBLE
 from nm_core.geometry import sample
-from nm_core.synth.pool import _skimage_photos
 from real_footage import KNOWN, clip_config, trimmed
-from video_benchmark import MH, MW, VARIANTS, render_pair
+from video_benchmark import VARIANTS, render_pair, scene
 
 DETECTORS = ("matte", "network", "both", "either")
 
@@ -60,15 +58,12 @@ def covered(video: Path, marker: np.ndarray, ad: np.ndarray, matcher) -> list:
 
 def occluded_variant(frames: int, out: Path, matcher) -> dict:
     """Precision, recall and IoU of each detector against the rendered occluders."""
-    photos = dict(zip(("astronaut", "coffee", "rocket", "chelsea", "immunohistochemistry"), _skimage_photos("test")))
-    poster = cv2.resize(photos["astronaut"], (MW, MH), interpolation=cv2.INTER_AREA)
-    backdrop = cv2.resize(photos["rocket"], (1100, 735), interpolation=cv2.INTER_CUBIC)
+    poster, ad, backdrop, texture = scene()
     d = out / "occluded"
-    render_pair(next(v for v in VARIANTS if v.name == "occluded"), frames, d, poster, photos["coffee"], backdrop,
-                photos["chelsea"])
+    render_pair(next(v for v in VARIANTS if v.name == "occluded"), frames, d, poster, ad, backdrop, texture)
     truth = np.load(d / "occluded.npy", mmap_mode="r")
     tp, fp, fn = (dict.fromkeys(DETECTORS, 0) for _ in range(3))
-    for i, got in enumerate(covered(d / "video.mp4", poster, photos["coffee"], matcher)):
+    for i, got in enumerate(covered(d / "video.mp4", poster, ad, matcher)):
         if got is None:
             continue
         (x0, y0, x1, y1), on, dets = got
@@ -81,7 +76,7 @@ def occluded_variant(frames: int, out: Path, matcher) -> dict:
             for k in DETECTORS}
 
 
-def real_clip(path: Path, frames: int | None, out: Path, matcher) -> dict:
+def real_clip(path: Path, frames: int | None, out: Path, matcher, ad: np.ndarray) -> dict:
     """Share of the surface each detector marks covered, over the frames nothing crosses:
     the mean over frames and the 95th percentile frame."""
     first = next(read_frames(path))
@@ -90,7 +85,7 @@ def real_clip(path: Path, frames: int | None, out: Path, matcher) -> dict:
     marker = np.ascontiguousarray(first[y:y + h, x:x + w])
     video = trimmed(path, frames, out)
     shares = {k: [] for k in DETECTORS}
-    for i, got in enumerate(covered(video, marker, _skimage_photos("test")[1], matcher)):
+    for i, got in enumerate(covered(video, marker, ad, matcher)):
         if got is None or any(a <= i <= b for a, b in clip.crossed):
             continue
         _, on, dets = got
@@ -121,8 +116,9 @@ def main() -> None:
     print(f"\nreal clips, first {a.frames} frames, where nothing crosses the surface: share of it marked covered "
           "(mean / 95th percentile frame)")
     print("| clip | " + " | ".join(DETECTORS) + " |\n|---|" + "---|" * len(DETECTORS))
+    ad = scene()[1]
     for n in names:
-        r = real_clip(data / n, a.frames, out, matcher)
+        r = real_clip(data / n, a.frames, out, matcher, ad)
         print(f"| {n} | " + " | ".join(f"{m:.4f} / {p:.4f}" for m, p in r.values()) + " |")
 
 

@@ -233,9 +233,9 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             if occlusion is not None:
                 # judged on the marker itself: the pixels beyond its outline are half background
                 second = None
-                if judge is not None:
-                    m = state.map if state.map is not None else homography_map(state.homography, hm, wm)
-                    second = lambda: judge.visibility(marker, frame, m)
+                if judge is not None:   # the map is built only if the matte has something to ask
+                    second = lambda: judge.visibility(marker, frame, state.map if state.map is not None
+                                                      else homography_map(state.homography, hm, wm))
                 matte = occlusion(roi, expected, np.where((border >= 0)[..., None], p, np.nan),
                                   confidence=conf, variants=variants, judge=second,
                                   judge_every=L >= CHECKED_BLUR)

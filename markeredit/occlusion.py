@@ -209,6 +209,14 @@ class OcclusionMatte:
                 best, best_err = e, d
         return () if best is None else (best,)
 
+    def _rim(self, on: np.ndarray) -> np.ndarray:
+        """The marker pixels of ``on`` ``(h, w)`` within ``rim`` pixels of its outline (or of
+        the frame's edge, where the marker runs off it): where an occluder comes in."""
+        r = self.cfg.rim
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        inner = cv2.erode(on.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        return on & ~inner.astype(bool)
+
     def _entered(self, core: np.ndarray, on: np.ndarray, was: np.ndarray,
                  seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The blobs of ``core`` ``(h, w)`` uint8 that a real occluder makes, and those that
@@ -223,10 +231,7 @@ class OcclusionMatte:
         is what the camera does to it: blur, glare, a fold."""
         if not core.any():
             return core, np.zeros(core.shape, bool)
-        r = self.cfg.rim
-        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        inner = cv2.erode(on.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        rim = on & ~inner.astype(bool)
+        rim = self._rim(on)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         touches = np.bincount(lab[rim], minlength=n) > 0
         touches[0] = False
@@ -262,10 +267,7 @@ class OcclusionMatte:
         lab = np.where(core > 0, lab, 0)
         asked = np.ones(n, bool)
         if not every:
-            r = self.cfg.rim
-            disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            inner = cv2.erode(on.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-            asked = np.bincount(lab[on & ~inner.astype(bool)], minlength=n) == 0
+            asked = np.bincount(lab[self._rim(on)], minlength=n) == 0
         asked[0] = False
         if not asked.any():
             return core
