@@ -24,8 +24,9 @@ import numpy as np
 from .classical import guided_matches, second_distances
 from .correspondence import Correspondence, Matcher
 from .filters import fine_detail, wide_blur
+from .follow import FollowConfig, follow
 from .geometry import (OFF_IMAGE, apply_homography, fit_homography, homography_map, inside, is_homography_map,
-                       normalised_homography, pixel_grid, resize_map, sample, sample_replicate, scale_matrix)
+                       is_plausible_homography, normalised_homography, pixel_grid, resize_map, sample, sample_replicate, scale_matrix)
 from .images import content_key
 from .metrics import band_correlation, normalised_detail_error
 
@@ -319,14 +320,21 @@ class PolishedMatcher:
 
     accepts_init = True     # the polish starts from it where it fits better
 
-    def __init__(self, base: Matcher, config: PolishConfig = PolishConfig()):
-        self.base, self.config = base, config
+    def __init__(self, base: Matcher, config: PolishConfig = PolishConfig(),
+                 follow: FollowConfig | None = FollowConfig()):
+        """follow: how a flat marker is followed from frame to frame (None: keypoints every frame)."""
+        self.base, self.config, self.follow = base, config, follow
         self.name = f"{base.name}+flow"
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         """As every matcher; ``init`` ``(Hm, Wm, 2)``: the last frame's map, handed to the base
         matcher where it takes one, a second start for the polish, and carried forward by the
-        flow where the base's answer is missing or doubtful (see ``carried``)."""
+        flow where the base's answer is missing or doubtful (see ``carried``). After a flat
+        frame, the marker is first followed without keypoints (``follow.py``)."""
+        if init is not None and self.follow is not None:
+            c = self.followed(marker, image, init)
+            if c is not None:
+                return c
         c = self.base.match(marker, image, init=init) if init is not None and self.base.accepts_init \
             else self.base.match(marker, image)
         if c.homography is not None:
@@ -346,6 +354,22 @@ class PolishedMatcher:
         # frame to frame drifts along the blur while its correlation barely moves
         better = carried_score >= (CARRY_MIN_NCC if score < 0 else score + CARRY_MARGIN)
         return carried if better and carried_score >= CARRY_MIN_NCC else c
+
+    def followed(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray) -> Correspondence | None:
+        """The marker followed from the last frame's map ``init`` ``(Hm, Wm, 2)`` where that was
+        a homography's and the answer shows the marker's detail (``follow``); else None."""
+        hm, wm = marker.shape[:2]
+        H0 = fit_homography(init, robust=False, stride=8)
+        if H0 is None or not is_homography_map(init, H0):
+            return None
+        H = follow(marker, image, H0, self.follow)
+        if H is None or not is_plausible_homography(H, hm, wm):
+            return None
+        m = homography_map(H, hm, wm)
+        shown = inside(m, *image.shape[:2])
+        if band_correlation(marker, image, m, shown) < CARRY_CHECK:
+            return None
+        return Correspondence(m, shown.astype(np.float32), H)
 
     def _polished(self, marker: np.ndarray, image: np.ndarray, c: Correspondence,
                   init: np.ndarray | None) -> Correspondence:

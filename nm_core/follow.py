@@ -1,0 +1,119 @@
+"""Following a flat marker from one video frame to the next without keypoint detection.
+
+The image is pulled back onto the marker's working grid along the last frame's homography,
+and the marker's corner points are followed into it by pyramidal Lucas-Kanade flow on
+light-normalised fine detail (``fine_detail``), forwards and back. Where the points agree
+with one homography, the marker is flat and that homography is the correction: each frame is
+measured against the marker itself, not against the last frame, so errors do not pile up
+from frame to frame. Where they do not agree (a bend, an occluder over much of it, a
+marker that moved beyond the flow's reach), there is no answer and the caller detects
+keypoints as usual. It costs a pull-back and a few hundred points' flow where SIFT would
+describe the whole window.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .filters import fine_detail
+from .geometry import apply_homography, inside, normalised_homography, rectify, scale_matrix
+from .images import content_key
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    max_side: int = 320        # longer side of the working grid (no finer than the marker is shown)
+    points: int = 400          # corner points of the marker followed
+    window: int = 21           # Lucas-Kanade window, working px
+    levels: int = 3            # pyramid levels: reach of about window * 2**levels / 2 px
+    round_trip: float = 0.3    # a point followed back must land this close to where it started
+    inlier: float = 1.0        # working px from the points' homography that counts as agreeing
+    min_points: int = 40       # fewer followed points: no answer
+    min_agree: float = 0.8     # share of the followed points that must agree with one homography
+    min_followed: float = 0.6  # share of all points that must be followed
+
+
+@dataclass(frozen=True)
+class _MarkerPoints:
+    detail: np.ndarray   # the working-size marker's fine detail, uint8 (h, w)
+    points: np.ndarray   # its corner points (n, 1, 2) float32, away from the border
+
+
+_CACHE: dict[tuple, _MarkerPoints] = {}   # the last few markers and sizes (a video asks every frame)
+
+
+def _to8(d: np.ndarray) -> np.ndarray:
+    return np.clip(d * 40 + 128, 0, 255).astype(np.uint8)
+
+
+def _marker_points(marker: np.ndarray, h: int, w: int, config: FollowConfig) -> _MarkerPoints:
+    key = (content_key(marker), h, w)
+    if key not in _CACHE:
+        if len(_CACHE) >= 8:
+            _CACHE.pop(next(iter(_CACHE)))
+        mk = cv2.resize(marker, (w, h), interpolation=cv2.INTER_AREA) if (h, w) != marker.shape[:2] else marker
+        detail = _to8(fine_detail(mk))
+        # the border band mixes in the background once pulled back: no points there
+        b = config.window // 2 + 2
+        mask = np.zeros((h, w), np.uint8)
+        mask[b:-b, b:-b] = 1
+        gray = cv2.cvtColor(mk, cv2.COLOR_RGB2GRAY)
+        pts = cv2.goodFeaturesToTrack(gray, config.points, 0.01, max(4.0, max(h, w) / 50), mask=mask)
+        _CACHE[key] = _MarkerPoints(detail, np.zeros((0, 1, 2), np.float32) if pts is None else pts)
+    return _CACHE[key]
+
+
+def working_size(hm: int, wm: int, H: np.ndarray, max_side: int) -> tuple[int, int]:
+    """The marker's working grid ``(h, w)`` under ``H``: at most ``max_side`` long and no finer
+    than the marker is shown at its centre, in steps of about 12% (so that a zooming video
+    reuses the same marker points)."""
+    c = np.float64([[wm / 2, hm / 2], [wm / 2 + 1, hm / 2], [wm / 2, hm / 2 + 1]])
+    f = apply_homography(H, c)
+    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
+    shown = float(np.sqrt(abs(ax * by - ay * bx)))
+    s = min(1.0, max_side / max(hm, wm), shown if np.isfinite(shown) and shown > 0 else 1.0)
+    s = min(1.0, 2.0 ** (np.round(np.log2(s) * 6) / 6))
+    return max(16, round(hm * s)), max(16, round(wm * s))
+
+
+def follow(marker: np.ndarray, image: np.ndarray, H: np.ndarray,
+           config: FollowConfig = FollowConfig()) -> np.ndarray | None:
+    """The marker->image homography ``(3, 3)`` of a flat ``marker`` ``(Hm, Wm, 3)`` in
+    ``image`` ``(H, W, 3)``, near where the last frame's homography ``H`` ``(3, 3)`` put it;
+    None where the followed points do not agree on one (see the module's docstring)."""
+    hm, wm = marker.shape[:2]
+    h, w = working_size(hm, wm, H, config.max_side)
+    mp = _marker_points(marker, h, w, config)
+    if len(mp.points) < config.min_points:
+        return None
+    S = scale_matrix(w / wm, h / hm)
+    M = H @ np.linalg.inv(S)                       # working grid -> image
+    pulled = _to8(fine_detail(rectify(image, M, (h, w))))
+    lk = dict(winSize=(config.window, config.window), maxLevel=config.levels,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    p0 = mp.points
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(mp.detail, pulled, p0, None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(pulled, mp.detail, p1, None, **lk)
+    src, dst = p0.reshape(-1, 2).astype(np.float64), p1.reshape(-1, 2).astype(np.float64)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) \
+        & (np.linalg.norm(back.reshape(-1, 2) - p0.reshape(-1, 2), axis=1) < config.round_trip) \
+        & inside(apply_homography(M, dst), *image.shape[:2])
+    n = int(ok.sum())
+    if n < max(config.min_points, config.min_followed * len(src)):
+        return None
+    src, dst = src[ok], dst[ok]
+    G, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, config.inlier, maxIters=2000, confidence=0.999)
+    G = normalised_homography(G)
+    if G is None or mask is None:
+        return None
+    agree = np.linalg.norm(apply_homography(G, src) - dst, axis=1) < config.inlier
+    if agree.sum() < max(config.min_points, config.min_agree * n):
+        return None
+    # the least-squares fit to the agreeing points (MAGSAC's weighted model sits off it)
+    G = normalised_homography(cv2.findHomography(src[agree], dst[agree], 0)[0])
+    if G is None:
+        return None
+    out = M @ G @ S
+    return out / out[2, 2]
