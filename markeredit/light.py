@@ -39,6 +39,11 @@ def _bin_medians(values: np.ndarray, bounds: np.ndarray, use: np.ndarray) -> np.
     return 0.5 * (values[(lo + hi - 1) // 2].astype(np.float64) + values[(lo + hi) // 2])
 
 
+# A frame value over the gain stays below this (255 / the gain's floor of 1e-3): a bin's
+# index times it plus the value sorts by bin, then by value, in one sort.
+_BIN_KEY = 2.0 ** 20
+
+
 def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """The camera's tone response, per channel a power law ``255 (v / 255) ** gamma`` as
     ``(3, 256)`` lookup tables (the scale is the gain's business). A gain alone cannot say
@@ -57,7 +62,8 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
         # both sorted bin by bin (the bins are ranges of m, so sorting m sorts them too):
         # each bin's median is then its middle element(s)
         x = _bin_medians(np.sort(m), bounds, use)
-        y = _bin_medians(f[np.lexsort((f, b))], bounds, use)
+        keyed = np.sort(b * _BIN_KEY + np.clip(f, 0, _BIN_KEY - 1))
+        y = _bin_medians(keyed, bounds, use) - use * _BIN_KEY
         good = (x >= 8) & (y >= 1)
         gamma = 1.0
         if good.sum() >= 3 and np.ptp(np.log(x[good])) > 0.5:
@@ -96,7 +102,8 @@ class Light:
         return self.gain * (img if self.tone is None else apply_tone(img, self.tone))
 
 
-SAMPLES = 20_000   # pixels the tone curve and the model choice are read from
+SAMPLES = 20_000     # pixels the tone curve and the model choice are read from
+REDUCED_FROM = 12.0  # a light smoother than this (sigma, px) is measured on a half-size copy
 
 
 def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
@@ -106,7 +113,22 @@ def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.nd
     the gain with a tone curve (alternating the curve given the gain and the gain given the
     curve). With ``curve=None`` the curve is kept only if it explains the frame clearly better
     (its median error on the marker's flat pixels below ``margin`` times the gain's alone);
-    True or False imposes it."""
+    True or False imposes it.
+
+    A smooth light (``sigma`` of ``REDUCED_FROM`` or more) is measured on a half-size copy of
+    the pictures and its gain enlarged back: it varies over ``sigma`` pixels, and a quarter of
+    the pixels say as much about it."""
+    if sigma >= REDUCED_FROM and min(covered.shape) >= 32:
+        h, w = covered.shape
+        half = lambda x: cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        small = _estimate(half(frame_roi), half(marker_roi), half(covered.astype(np.float32)) > 0.99,
+                          sigma / 2, curve, rounds, margin)
+        return Light(cv2.resize(small.gain, (w, h), interpolation=cv2.INTER_LINEAR), small.tone)
+    return _estimate(frame_roi, marker_roi, covered, sigma, curve, rounds, margin)
+
+
+def _estimate(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float,
+              curve: bool | None, rounds: int, margin: float) -> Light:
     frame_blur = covered_blur(frame_roi, covered, sigma)   # the same in every fit below
     linear = Light(shading(frame_roi, marker_roi, covered, sigma, frame_blur), None)
     if curve is False:

@@ -277,6 +277,24 @@ class OcclusionMatte:
         keep[0] = False
         return keep[lab].astype(np.uint8)
 
+    def _nothing_covers(self, score: np.ndarray, on: np.ndarray) -> bool:
+        """Whether the sharp marker's misfit ``score`` ``(h, w)`` (before the blurs, the
+        highlight test and the track's confidence, which can only lower it) leaves no pixel
+        that could end in the matte's core: none over the lowest threshold a pixel can have
+        (a covered one's), once opened as the core is. Most frames of most footage: the
+        rest of the matte's tests are then skipped, with the same result."""
+        cfg = self.cfg
+        least = 0.5 * (cfg.low + cfg.high) * cfg.keep
+        cand = ((score > least) & on).astype(np.uint8)
+        return not cand.any() or not cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)).any()
+
+    def _clear(self, on: np.ndarray) -> np.ndarray:
+        """The matte of a frame where nothing covers the marker (all 0), remembered as such."""
+        self.fresh = False
+        self.prev[:] = 0
+        self.coming[:] = False
+        return np.zeros(on.shape, np.float32)
+
     def __call__(self, frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray, confidence: np.ndarray | None = None,
                  variants: tuple[np.ndarray, ...] = (),
@@ -301,14 +319,16 @@ class OcclusionMatte:
         # count as covered: a misregistered marker stays inside it, an occluder does not;
         # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
-        off = None
-        for e in (sharp, *self._defocus(frame, sharp, on), *variants):
-            lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
-            d = channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
-            off = d if off is None else np.minimum(off, d)
+        off_by = lambda e: channel_max(np.maximum(np.maximum((cv2.erode(e, k) if cfg.slack else e) - frame,
+                                                             frame - (cv2.dilate(e, k) if cfg.slack else e)), 0))
+        off = off_by(sharp)
         luma = sharp.mean(-1)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
         tol = cfg.noise + cfg.edge * contrast
+        if self._nothing_covers(off / tol, on):
+            return self._clear(on)
+        for e in (*self._defocus(frame, sharp, on), *variants):
+            off = np.minimum(off, off_by(e))
         # a highlight's white is judged against the noise alone: the print's contrast
         # excuses misregistration, not colour
         off = np.minimum(off, highlight_misfit(frame, sharp, cfg.noise) * (tol / cfg.noise))

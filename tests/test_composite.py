@@ -175,3 +175,27 @@ def test_in_a_sharp_frame_only_what_appears_inside_the_surface_is_checked():
     edge_only = frame.copy()
     edge_only[30:70, 90:130] = marker[30:70, 90:130]
     assert run(edge_only, False)[70:115, 5:35].mean() > 0.9 and len(asked) == 2   # nothing to ask
+
+
+def test_the_clear_frame_shortcut_gives_the_full_matte_s_answer():
+    """A frame whose sharp misfit leaves nothing for the core skips the matte's other tests;
+    a hand that fades to under the first threshold but over the kept one (hysteresis) must
+    still be covered, exactly as without the shortcut."""
+    from markeredit.occlusion import OcclusionMatte
+
+    marker = make_poster(np.random.default_rng(5), 120, 160).astype(np.float32)
+    marker[40:120, 0:70] = 128        # plain paper where the hand is: a known misfit per strength
+    p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
+    skin = np.float32([205, 150, 120])
+    frames = []
+    for strength in (0.0, 1.0, 1.0, 0.22, 0.0):     # 0.22: 17 levels, between the two thresholds
+        f = marker.copy()
+        f[50:120, 0:60] = (1 - strength) * marker[50:120, 0:60] + strength * skin   # over the lower edge
+        frames.append(f)
+    full, short = OcclusionMatte((120, 160)), OcclusionMatte((120, 160))
+    full._nothing_covers = lambda score, on: False
+    got = [(full(f, marker, p), short(f, marker, p)) for f in frames]
+    for a, b in got:
+        np.testing.assert_array_equal(a, b)
+    assert got[2][1][60:115, 5:55].mean() > 0.9 and got[3][1][60:115, 5:55].mean() > 0.5
+    assert got[0][1].max() == 0 and got[4][1].max() == 0
