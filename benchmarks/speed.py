@@ -2,9 +2,12 @@
 poster bending, where the dense path runs), beside the floor: ffmpeg alone decoding and
 re-encoding the same video; each command one step after another (--jobs 1) and as concurrent
 stages (--jobs N, default the machine's cores), with the ratio between them. Then where the
-time goes, per step.
+time goes, per step. With ``--baseline DIR`` (a checkout of another version, e.g. made by
+``git worktree add DIR <commit>``) each command is also run with that checkout's code, in the
+same run, and the ratio of the two printed.
 
     python benchmarks/speed.py [--frames 60] [--method sift-h+flow] [--jobs N] [--out data/speed]
+                               [--baseline DIR]
 """
 from __future__ import annotations
 
@@ -54,9 +57,12 @@ def make_video(path: Path, w: int, h: int, n: int, bent: bool = False) -> np.nda
     return poster
 
 
-def timed(cmd: list[str]) -> float:
+def timed(cmd: list[str], code: Path | None = None) -> float:
+    """Seconds ``cmd`` takes; ``code``: a checkout whose packages it runs instead of these (run
+    from there: ``python -m`` looks in the working folder first)."""
+    env = None if code is None else {**os.environ, "PYTHONPATH": str(code)}
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, env=env, cwd=code)
     return time.perf_counter() - t0
 
 
@@ -66,8 +72,14 @@ def main() -> None:
     ap.add_argument("--method", default="sift-h+flow")
     ap.add_argument("--out", default="data/speed")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2, help="threads of the staged runs")
+    ap.add_argument("--baseline", help="a checkout of another version: each command is also timed with its code")
     a = ap.parse_args()
-    out = Path(a.out)
+    base = None
+    if a.baseline:
+        base = Path(a.baseline).resolve()
+        if not (base / "markeredit" / "__init__.py").is_file():
+            sys.exit(f"speed.py: {a.baseline}: not a markeredit checkout (no markeredit/__init__.py)")
+    out = Path(a.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     ff = imageio_ffmpeg.get_ffmpeg_exe()
     me = [sys.executable, "-m", "markeredit"]
@@ -75,7 +87,7 @@ def main() -> None:
           "(ratio of the two)")
     print("| size | ffmpeg decode + encode | track | insert-ad | propagate |")
     print("|---|---|---|---|---|")
-    stages = {}
+    stages, against = {}, []
     for w, h, bent in ((640, 480, False), (1280, 720, False), (640, 480, True)):
         size = f"{w}x{h}" + (" bent" if bent else "")
         v = out / f"in_{w}x{h}{'_bent' if bent else ''}.mp4"
@@ -92,12 +104,16 @@ def main() -> None:
                 "insert-ad": ["insert-ad", str(v), "--marker", str(out / "poster.png"), "--ad", str(out / "ad.png"),
                               "-o", str(out / "ins.mp4")],
                 "propagate": ["propagate", str(v), "--marker", str(out / f"edit_{w}.png"), "-o", str(out / "prop.mp4")]}
-        cells = []
+        cells, vs = [], []
         for args in runs.values():
             one, staged = (timed(me + args + common + ["--jobs", str(j)]) for j in (1, a.jobs))
             cells.append(f"{a.frames / one:.1f} ({floor / one:.2f}) / {a.frames / staged:.1f} ({floor / staged:.2f})"
                          f" ({one / staged:.2f}x)")
+            if base is not None:
+                old = timed(me + args + common + ["--jobs", str(a.jobs)], base)
+                vs.append(f"{a.frames / staged:.1f} / {a.frames / old:.1f} ({old / staged:.2f}x)")
         print(f"| {size} | {a.frames / floor:.1f} (1.00) | " + " | ".join(cells) + " |")
+        against.append(f"| {size} | " + " | ".join(vs) + " |")
         # Where the time of insert-ad goes, stage by stage, in this process.
         m = nm_core.load_matcher(a.method)
         tracker = MarkerTracker(m, poster, 30)
@@ -121,6 +137,11 @@ def main() -> None:
             t["encode"] += t0 - t3
         wr.close()
         stages[size] = t
+    if base is not None:
+        print(f"\nagainst the baseline {base}, --jobs {a.jobs}: fps of this checkout / the baseline's (ratio)")
+        print("| size | track | insert-ad | propagate |")
+        print("|---|---|---|---|")
+        print("\n".join(against))
     print("\nwhere insert-ad's time goes (ms per frame)")
     print("| size | " + " | ".join(next(iter(stages.values()))) + " |")
     print("|---|" + "---|" * len(next(iter(stages.values()))))
