@@ -62,7 +62,10 @@ def timed(cmd: list[str], code: Path | None = None) -> float:
     from there: ``python -m`` looks in the working folder first)."""
     env = None if code is None else {**os.environ, "PYTHONPATH": str(code)}
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True, env=env, cwd=code)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=code)
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no message"])[-1]
+        sys.exit(f"speed.py: {' '.join(cmd[2:4])} failed{f' with {code}' if code else ''}: {last}")
     return time.perf_counter() - t0
 
 

@@ -284,7 +284,7 @@ class OcclusionMatte:
         (a covered one's), once opened as the core is. Most frames of most footage: the
         rest of the matte's tests are then skipped, with the same result."""
         cfg = self.cfg
-        least = 0.5 * (cfg.low + cfg.high) * cfg.keep
+        least = 0.5 * (cfg.low + cfg.high) * min(1.0, cfg.keep)
         cand = ((score > least) & on).astype(np.uint8)
         return not cand.any() or not cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)).any()
 

@@ -27,12 +27,15 @@ class FollowConfig:
     max_side: int = 320        # longer side of the working grid (no finer than the marker is shown)
     points: int = 400          # corner points of the marker followed
     window: int = 21           # Lucas-Kanade window, working px
-    levels: int = 3            # pyramid levels: reach of about window * 2**levels / 2 px
+    levels: int = 3            # pyramid levels (on fine detail the reach is about 20 working px)
     round_trip: float = 0.3    # a point followed back must land this close to where it started
     inlier: float = 1.0        # working px from the points' homography that counts as agreeing
     min_points: int = 40       # fewer followed points: no answer
     min_agree: float = 0.8     # share of the followed points that must agree with one homography
     min_followed: float = 0.6  # share of all points that must be followed
+    again: float = 0.25        # a correction that turns or scales a corner more than this (working
+                               # px, beyond its shift) is followed once more: one pass under-shoots a turn
+    passes: int = 3            # at most this many passes
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,7 @@ def _to8(d: np.ndarray) -> np.ndarray:
 
 
 def _marker_points(marker: np.ndarray, h: int, w: int, config: FollowConfig) -> _MarkerPoints:
-    key = (content_key(marker), h, w)
+    key = (content_key(marker), h, w, config.points, config.window)
     if key not in _CACHE:
         if len(_CACHE) >= 8:
             _CACHE.pop(next(iter(_CACHE)))
@@ -89,7 +92,27 @@ def follow(marker: np.ndarray, image: np.ndarray, H: np.ndarray,
     if len(mp.points) < config.min_points:
         return None
     S = scale_matrix(w / wm, h / hm)
-    M = H @ np.linalg.inv(S)                       # working grid -> image
+    got = _followed(mp, image, H @ np.linalg.inv(S), config)
+    if got is None:
+        return None
+    M, moved = got
+    for _ in range(config.passes - 1):
+        if moved <= config.again:
+            break
+        more = _followed(mp, image, M, config)
+        if more is None:
+            break
+        M, moved = more
+    out = M @ S
+    return out / out[2, 2]
+
+
+def _followed(mp: _MarkerPoints, image: np.ndarray, M: np.ndarray,
+              config: FollowConfig) -> tuple[np.ndarray, float] | None:
+    """One pass: the marker's points followed into ``image`` pulled back through ``M`` ``(3,
+    3)`` (working grid -> image); the corrected working grid -> image homography and how far
+    the correction moves the grid's corners beyond its mean shift (working px), or None."""
+    h, w = mp.detail.shape
     pulled = _to8(fine_detail(rectify(image, M, (h, w))))
     lk = dict(winSize=(config.window, config.window), maxLevel=config.levels,
               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
@@ -115,5 +138,6 @@ def follow(marker: np.ndarray, image: np.ndarray, H: np.ndarray,
     G = normalised_homography(cv2.findHomography(src[agree], dst[agree], 0)[0])
     if G is None:
         return None
-    out = M @ G @ S
-    return out / out[2, 2]
+    corners = np.float64([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    d = apply_homography(G, corners) - corners
+    return M @ G, float(np.abs(d - d.mean(0)).max())

@@ -69,3 +69,45 @@ def test_a_bent_marker_is_not_followed():
 def test_nothing_is_followed_where_the_marker_is_not():
     other = make_poster(np.random.default_rng(11), HM, WM)
     assert follow(MARKER, _image(other, homography_map(H, HM, WM)), H) is None
+
+
+# A print larger than it is shown: followed on a working grid a third of its size, where the
+# pixel-centre scaling between the two matters.
+BIG = make_poster(np.random.default_rng(7), 720, 960)
+H_BIG = np.array([[0.34, 0.02, 100.0], [-0.01, 0.33, 80.0], [1e-5, 5e-6, 1.0]])
+
+
+def _big_error(Ha, Hb) -> float:
+    return float(np.abs(marker_corners(Ha, 720, 960) - marker_corners(Hb, 720, 960)).max())
+
+
+def test_a_large_print_is_followed_on_its_working_grid():
+    image = _image(BIG, homography_map(H_BIG, 720, 960))
+    got = follow(BIG, image, _moved(H_BIG, 5.0, 3.0, 0.5))
+    assert got is not None and _big_error(got, H_BIG) < 0.15, None if got is None else _big_error(got, H_BIG)
+
+
+def test_a_turn_is_followed_without_lag():
+    """One Lucas-Kanade pass under-shoots a turn; the correction is followed once more."""
+    image = _image(BIG, homography_map(H_BIG, 720, 960))
+    for degrees in (1.5, 4.0):
+        got = follow(BIG, image, _moved(H_BIG, 0.0, 0.0, degrees))
+        assert got is not None and _big_error(got, H_BIG) < 0.15, (degrees, None if got is None else _big_error(got, H_BIG))
+
+
+def test_the_video_matcher_follows_a_flat_marker_and_checks_it():
+    """In a video the matcher's answer after a flat frame is the followed one, exact, and a
+    frame where the marker is gone is not followed (its detail does not correlate)."""
+    from nm_core import load_matcher
+
+    matcher = load_matcher("sift-h+flow")
+    truth, last = H, homography_map(_moved(H, 4.0, -2.0, 1.0), HM, WM)
+    for k in range(5):
+        truth = _moved(truth, 2.0, 1.0, 0.5)
+        image = _image(MARKER, homography_map(truth, HM, WM), noise=2.0, seed=k)
+        assert matcher.followed(MARKER, image, last) is not None
+        c = matcher.match(MARKER, image, init=last)
+        assert _corner_error(c.homography, truth) < 0.15, _corner_error(c.homography, truth)
+        last = c.map
+    other = _image(make_poster(np.random.default_rng(11), HM, WM), homography_map(truth, HM, WM))
+    assert matcher.followed(MARKER, other, last) is None
