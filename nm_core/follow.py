@@ -29,7 +29,8 @@ class FollowConfig:
     window: int = 21           # Lucas-Kanade window, working px
     levels: int = 3            # pyramid levels (on fine detail the reach is about 20 working px)
     round_trip: float = 0.3    # a point followed back must land this close to where it started
-    inlier: float = 1.0        # working px from the points' homography that counts as agreeing
+    inlier: float = 0.5        # working px from the points' homography that counts as agreeing
+                               # (at 1 px, bends of a pixel were taken for flat and the edit misfit)
     min_points: int = 40       # fewer followed points: no answer
     min_agree: float = 0.8     # share of the followed points that must agree with one homography
     min_followed: float = 0.6  # share of all points that must be followed
