@@ -65,7 +65,8 @@ def timed(cmd: list[str], code: Path | None = None) -> float:
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=code)
     if r.returncode != 0:
         last = (r.stderr.strip().splitlines() or ["no message"])[-1]
-        sys.exit(f"speed.py: {' '.join(cmd[2:4])} failed{f' with {code}' if code else ''}: {last}")
+        what = " ".join(Path(c).name for c in cmd[:4])
+        sys.exit(f"speed.py: {what} ... failed{f' with {code}' if code else ''}: {last}")
     return time.perf_counter() - t0
 
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from nm_core.geometry import (apply_homography, homography_map, inside, invert_map, marker_corners,
+from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, marker_corners,
                               sample_replicate)
 from nm_core.synth.photometric import motion_blur
 
@@ -176,10 +176,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     (x0, y0, x1, y1), p = got
     on = finite_points(p)
     # marker pixels per frame pixel, from the homography at the marker's centre
-    c = np.array([[wm / 2, hm / 2], [wm / 2 + 1, hm / 2], [wm / 2, hm / 2 + 1]])
-    f = apply_homography(state.homography, c)
-    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
-    scale = np.sqrt(abs(ax * by - ay * bx))
+    scale = centre_scale(state.homography, hm, wm)
     # colours (and alpha) read with the layer's edges replicated: the feather alone fades the
     # outline (black read from outside would darken it a second time: a dark fringe)
     col = sample_replicate(prefilter(layer.rgb, scale), p).astype(np.float32)

@@ -319,8 +319,10 @@ class OcclusionMatte:
         # count as covered: a misregistered marker stays inside it, an occluder does not;
         # and it must be unlike the marker under any blur the camera may have given it.
         k = np.ones((2 * cfg.slack + 1, 2 * cfg.slack + 1), np.uint8)
-        off_by = lambda e: channel_max(np.maximum(np.maximum((cv2.erode(e, k) if cfg.slack else e) - frame,
-                                                             frame - (cv2.dilate(e, k) if cfg.slack else e)), 0))
+        def off_by(e: np.ndarray) -> np.ndarray:
+            lo, hi = (cv2.erode(e, k), cv2.dilate(e, k)) if cfg.slack else (e, e)
+            return channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
+
         off = off_by(sharp)
         luma = sharp.mean(-1)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))

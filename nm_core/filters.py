@@ -29,6 +29,12 @@ def fine_detail(img: np.ndarray, normalise: bool = True) -> np.ndarray:
     return d / (cv2.GaussianBlur(np.abs(d), (0, 0), 6) + 2.0) if normalise else d
 
 
+def detail8(d: np.ndarray) -> np.ndarray:
+    """Normalised fine detail ``(h, w)`` (``fine_detail``) as 8-bit levels around 128, what
+    OpenCV's flows take."""
+    return np.clip(d * 40 + 128, 0, 255).astype(np.uint8)
+
+
 def band_pass(img: np.ndarray) -> np.ndarray:
     """Mid-frequency detail of an RGB picture's luma ``(h, w)`` float32."""
     g = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)

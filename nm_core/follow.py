@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .filters import fine_detail
-from .geometry import apply_homography, inside, normalised_homography, rectify, scale_matrix
-from .images import content_key
+from .filters import detail8, fine_detail
+from .geometry import apply_homography, centre_scale, inside, normalised_homography, rectify, scale_matrix
+from .images import content_key, remembered
 
 
 @dataclass(frozen=True)
@@ -48,35 +48,24 @@ class _MarkerPoints:
 _CACHE: dict[tuple, _MarkerPoints] = {}   # the last few markers and sizes (a video asks every frame)
 
 
-def _to8(d: np.ndarray) -> np.ndarray:
-    return np.clip(d * 40 + 128, 0, 255).astype(np.uint8)
-
-
 def _marker_points(marker: np.ndarray, h: int, w: int, config: FollowConfig) -> _MarkerPoints:
-    key = (content_key(marker), h, w, config.points, config.window)
-    if key not in _CACHE:
-        if len(_CACHE) >= 8:
-            _CACHE.pop(next(iter(_CACHE)))
+    def make() -> _MarkerPoints:
         mk = cv2.resize(marker, (w, h), interpolation=cv2.INTER_AREA) if (h, w) != marker.shape[:2] else marker
-        detail = _to8(fine_detail(mk))
         # the border band mixes in the background once pulled back: no points there
         b = config.window // 2 + 2
         mask = np.zeros((h, w), np.uint8)
         mask[b:-b, b:-b] = 1
         gray = cv2.cvtColor(mk, cv2.COLOR_RGB2GRAY)
         pts = cv2.goodFeaturesToTrack(gray, config.points, 0.01, max(4.0, max(h, w) / 50), mask=mask)
-        _CACHE[key] = _MarkerPoints(detail, np.zeros((0, 1, 2), np.float32) if pts is None else pts)
-    return _CACHE[key]
+        return _MarkerPoints(detail8(fine_detail(mk)), np.zeros((0, 1, 2), np.float32) if pts is None else pts)
+    return remembered(_CACHE, (content_key(marker), h, w, config.points, config.window), make)
 
 
 def working_size(hm: int, wm: int, H: np.ndarray, max_side: int) -> tuple[int, int]:
     """The marker's working grid ``(h, w)`` under ``H``: at most ``max_side`` long and no finer
     than the marker is shown at its centre, in steps of about 12% (so that a zooming video
     reuses the same marker points)."""
-    c = np.float64([[wm / 2, hm / 2], [wm / 2 + 1, hm / 2], [wm / 2, hm / 2 + 1]])
-    f = apply_homography(H, c)
-    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
-    shown = float(np.sqrt(abs(ax * by - ay * bx)))
+    shown = centre_scale(H, hm, wm)
     s = min(1.0, max_side / max(hm, wm), shown if np.isfinite(shown) and shown > 0 else 1.0)
     s = min(1.0, 2.0 ** (np.round(np.log2(s) * 6) / 6))
     return max(16, round(hm * s)), max(16, round(wm * s))
@@ -114,7 +103,7 @@ def _followed(mp: _MarkerPoints, image: np.ndarray, M: np.ndarray,
     3)`` (working grid -> image); the corrected working grid -> image homography and how far
     the correction moves the grid's corners beyond its mean shift (working px), or None."""
     h, w = mp.detail.shape
-    pulled = _to8(fine_detail(rectify(image, M, (h, w))))
+    pulled = detail8(fine_detail(rectify(image, M, (h, w))))
     lk = dict(winSize=(config.window, config.window), maxLevel=config.levels,
               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
     p0 = mp.points

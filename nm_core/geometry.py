@@ -121,6 +121,17 @@ def is_plausible_homography(H: np.ndarray, h: int, w: int, min_area: float = 64.
     return bool(d.max() ** 3 <= max_stretch * d.min() ** 3)
 
 
+def centre_scale(H: np.ndarray, h: int, w: int) -> np.float64:
+    """How many target pixels one pixel of an ``h x w`` grid covers at its centre under the
+    homography ``H`` ``(3, 3)``, by area (the square root of the local Jacobian's determinant);
+    NaN where ``H`` sends the centre to infinity. A NumPy float64, so that arrays scaled by it
+    compute in double precision."""
+    c = np.float64([[w / 2, h / 2], [w / 2 + 1, h / 2], [w / 2, h / 2 + 1]])
+    f = apply_homography(H, c)
+    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
+    return np.sqrt(abs(ax * by - ay * bx))
+
+
 def scale_matrix(sx: float, sy: float) -> np.ndarray:
     """Homography that resizes an image by ``(sx, sy)`` under the pixel-centre convention.
 
@@ -293,10 +304,7 @@ def rectify(image: np.ndarray, M: np.ndarray, size: tuple[int, int]) -> np.ndarr
     Returns ``(h, w[, C])`` in ``image``'s dtype.
     """
     h, w = size
-    c = np.float64([[w / 2, h / 2], [w / 2 + 1, h / 2], [w / 2, h / 2 + 1]])
-    f = apply_homography(M, c)
-    (ax, ay), (bx, by) = f[1] - f[0], f[2] - f[0]
-    shrink = np.sqrt(abs(ax * by - ay * bx))       # image pixels per grid pixel, at the centre
+    shrink = centre_scale(M, h, w)       # image pixels per grid pixel, at the centre
     if np.isfinite(shrink) and shrink > 1.0:
         image = cv2.GaussianBlur(image, (0, 0), 0.5 * np.sqrt(shrink ** 2 - 1))
     return cv2.warpPerspective(image, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,

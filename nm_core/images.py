@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
+from typing import Any
 from pathlib import Path
 
 import cv2
@@ -113,6 +115,19 @@ def save_image(path: str | os.PathLike, img: np.ndarray) -> None:
         buf.tofile(p)
     except OSError as e:
         raise OSError(e.errno, f"writing failed ({e.strerror or e})", str(p)) from None
+
+
+REMEMBERED = 8   # per-marker results a cache keeps (a video asks for the same every frame)
+
+
+def remembered(cache: dict, key, make: Callable[[], Any]) -> Any:
+    """``cache[key]``, made by ``make()`` when missing; the cache keeps the last
+    ``REMEMBERED`` keys made."""
+    if key not in cache:
+        if len(cache) >= REMEMBERED:
+            cache.pop(next(iter(cache)))
+        cache[key] = make()
+    return cache[key]
 
 
 def content_key(img: np.ndarray) -> bytes:

@@ -6,7 +6,7 @@ import numpy as np
 
 from .filters import band_pass, fine_detail
 from .geometry import sample
-from .images import content_key
+from .images import content_key, remembered
 
 
 def endpoint_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -84,12 +84,8 @@ def band_correlation(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid
     back along ``m`` ``(Hm, Wm, 2)``, over ``valid`` ``(Hm, Wm)``: near 0 where the marker is
     not there, and unaffected by the light's level (a band-pass, then a correlation). The
     band starts above the finest scale, where a dim frame holds mostly sensor noise."""
-    key = content_key(marker)
-    if key not in _MARKER_BANDS:
-        if len(_MARKER_BANDS) >= 8:
-            _MARKER_BANDS.pop(next(iter(_MARKER_BANDS)))
-        _MARKER_BANDS[key] = band_pass(marker)
-    a, b = _MARKER_BANDS[key][valid], band_pass(sample(image, m))[valid]
+    a = remembered(_MARKER_BANDS, content_key(marker), lambda: band_pass(marker))[valid]
+    b = band_pass(sample(image, m))[valid]
     a, b = a - a.mean(), b - b.mean()
     den = float(np.sqrt((a * a).sum() * (b * b).sum()))
     return float((a * b).sum() / den) if den > 0 else 0.0

@@ -23,11 +23,11 @@ import numpy as np
 
 from .classical import guided_matches, second_distances
 from .correspondence import Correspondence, Matcher
-from .filters import fine_detail, wide_blur
+from .filters import detail8, fine_detail, wide_blur
 from .follow import FollowConfig, follow
 from .geometry import (OFF_IMAGE, apply_homography, fit_homography, homography_map, inside, is_homography_map,
                        is_plausible_homography, normalised_homography, pixel_grid, resize_map, sample, sample_replicate, scale_matrix)
-from .images import content_key
+from .images import content_key, remembered
 from .metrics import band_correlation, normalised_detail_error
 
 
@@ -145,13 +145,10 @@ _MARKER_KEYPOINTS: dict[bytes, tuple[np.ndarray, np.ndarray | None]] = {}
 def _marker_keypoints(marker: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """SIFT keypoints ``(n, 2)`` and descriptors of the (working-size) marker, remembered for
     the last few markers: a video polishes the same marker every frame."""
-    key = content_key(marker)
-    if key not in _MARKER_KEYPOINTS:
-        if len(_MARKER_KEYPOINTS) >= 8:
-            _MARKER_KEYPOINTS.pop(next(iter(_MARKER_KEYPOINTS)))
+    def detect():
         k, d = cv2.SIFT_create(2000).detectAndCompute(cv2.cvtColor(marker, cv2.COLOR_RGB2GRAY), None)
-        _MARKER_KEYPOINTS[key] = (np.float64([p.pt for p in k]).reshape(-1, 2), d)
-    return _MARKER_KEYPOINTS[key]
+        return np.float64([p.pt for p in k]).reshape(-1, 2), d
+    return remembered(_MARKER_KEYPOINTS, content_key(marker), detect)
 
 
 def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, reach: float,
@@ -203,10 +200,6 @@ def keypoint_offsets(marker: np.ndarray, pulled: np.ndarray, valid: np.ndarray, 
     return KeypointOffsets(spline.grid(), int(inl.sum()), planar, G)
 
 
-def _to8(d: np.ndarray) -> np.ndarray:
-    return np.clip(d * 40 + 128, 0, 255).astype(np.uint8)
-
-
 def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.ndarray,
                config: PolishConfig = PolishConfig(), start: np.ndarray | None = None) -> np.ndarray:
     """The map ``m`` ``(Hm, Wm, 2)`` (marker -> image pixels) polished by optical flow over the
@@ -247,7 +240,7 @@ def polish_map(marker: np.ndarray, image: np.ndarray, m: np.ndarray, valid: np.n
 
     def one_pass(cur: np.ndarray) -> np.ndarray:
         pulled = fine_detail(sample(image, cur))
-        flow = dis.calc(_to8(ref), _to8(pulled), None)        # ref(x) ~ pulled(x + flow(x))
+        flow = dis.calc(detail8(ref), detail8(pulled), None)        # ref(x) ~ pulled(x + flow(x))
         q = grid + flow
         fit = np.abs(sample_replicate(pulled[..., None], q)[..., 0] - ref)
         wgt = texture * np.exp(-((fit / 0.5) ** 2)) * ok + 1e-6
