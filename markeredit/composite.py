@@ -15,7 +15,7 @@ from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, 
 from nm_core.synth.photometric import motion_blur
 
 from .light import Light, estimate_light
-from .motionblur import blur_length
+from .motionblur import Motion, Shutter
 from .occlusion import Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
 from .warpmap import untangle
@@ -148,17 +148,18 @@ CHECKED_BLUR = 1.5
 
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
-              occlusion: OcclusionMatte | None = None, motion: tuple[float, float] | None = None,
-              grain: bool = False, judge: Judge | None = None) -> Composited:
+              occlusion: OcclusionMatte | None = None, motion: Motion | None = None,
+              grain: bool = False, judge: Judge | None = None, shutter: Shutter | None = None) -> Composited:
     """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
 
     Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
     feathered over about ``edge_px`` frame pixels. With ``marker`` (the picture as printed):
     if ``relight``, the layer takes the spatially varying gain and colour cast that the frame
     shows on the marker (see ``shading``); with ``occlusion``, whatever covers the marker
-    stays in front of the layer (see ``occlusion.OcclusionMatte``); with ``motion`` (the
-    marker's displacement in frame pixels since the last frame), the layer gets the motion
-    blur the frame shows on the marker (see ``blur_length``); with ``grain``, the frame's
+    stays in front of the layer (see ``occlusion.OcclusionMatte``); with ``motion`` (how the
+    marker moved since the last frame), the layer gets the motion
+    blur the frame shows on the marker (``shutter``: what the frames before said of the
+    camera's shutter, see ``motionblur.Shutter``; None: this frame alone); with ``grain``, the frame's
     noise, measured on the marker, is added to the layer; ``judge`` gives the matte a second
     opinion (see ``occlusion.Judge``): on every blob in frames blurred by ``CHECKED_BLUR`` or
     more, else on those inside the surface.
@@ -168,7 +169,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             occlusion.reset()
         return Composited(frame)
     hm, wm = layer.alpha.shape
-    pad = 4 + int(np.ceil(np.hypot(*motion))) if motion is not None else 4
+    pad = 4 + int(np.ceil(np.hypot(*motion.shift))) if motion is not None else 4
     # the pixels the outline crosses, inside and out, are what an anti-aliased edge is made of
     got = marker_coords(state, (hm, wm), frame.shape[:2], planar, pad, outside=1.0)
     if got is None:
@@ -213,8 +214,9 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             variants: tuple[np.ndarray, ...] = ()
             L = 0.0
             if motion is not None:
-                L = blur_length(roi, expected, clean, motion)
-                angle = float(np.arctan2(motion[1], motion[0]))
+                L = (shutter or Shutter()).length(roi, expected, covered, clean, motion,
+                                                  motion.field(p, (x0, y0)))
+                angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 if L > 0:
                     if occlusion is not None:
                         # a turning or bending surface blurs unevenly: where the frame is blurred

@@ -9,7 +9,7 @@ import numpy as np
 
 from .composite import Composited, Layer, composite
 from .debugview import debug_frame
-from .motionblur import marker_motion
+from .motionblur import Shutter, marker_motion
 from .occlusion import OcclusionMatte, is_grey
 from .options import PASTE, RenderOptions
 from .tracker import TrackState
@@ -46,6 +46,7 @@ class Renderer:
         self.surfaces, self.options, self.debug = list(surfaces), options, debug
         self.mattes = [OcclusionMatte(s.marker.shape[:2], grey=is_grey(s.marker), still=still)
                        if options.occlusion else None for s in self.surfaces]
+        self.shutters = [Shutter() for _ in self.surfaces]   # the camera's, as each surface shows it
         self.last: list[TrackState | None] = [None] * len(self.surfaces)
         self.seen = [0] * len(self.surfaces)   # frames each surface was visible in
         self.frames = 0
@@ -66,7 +67,7 @@ class Renderer:
             self.last[k] = s
             d = composite(out if stack else frame, surface.layer, s, opt.planar, marker=surface.marker, relight=opt.relight,
                           occlusion=self.mattes[k] if opt.occlusion else None, motion=motion, grain=opt.grain,
-                          judge=opt.judge)
+                          judge=opt.judge, shutter=self.shutters[k])
             out = d.frame
             drawn.append(d)
             if view is not None:

@@ -1,7 +1,7 @@
 import numpy as np
 
 from markeredit.composite import Layer, composite
-from markeredit.motionblur import blur_length
+from markeredit.motionblur import Motion
 from markeredit.tracker import TrackState
 from nm_core.synth.photometric import motion_blur
 from nm_core.synth.posters import make_poster
@@ -9,15 +9,6 @@ from nm_core.synth.posters import make_poster
 
 def _state(H):
     return TrackState(5, homography=H, visible=True, alpha=1.0, mean_confidence=1.0)
-
-
-def test_blur_length_finds_the_frame_s_own_motion_blur():
-    marker = make_poster(np.random.default_rng(3), 120, 160).astype(np.float32)
-    usable = np.ones(marker.shape[:2], bool)
-    blurred = motion_blur(marker, 6.0, 0.0)
-    assert blur_length(blurred, marker, usable, (8.0, 0.0)) == 6.0      # 3/4 of the motion
-    assert blur_length(marker, marker, usable, (8.0, 0.0)) == 0.0       # a sharp frame stays sharp
-    assert blur_length(blurred, marker, usable, (0.5, 0.0)) == 0.0      # no motion, no blur
 
 
 def test_motion_blur_and_grain_reach_the_insert():
@@ -32,7 +23,7 @@ def test_motion_blur_and_grain_reach_the_insert():
     ad[:, ::16] = 255                      # thin vertical lines: blur spreads them
     layer = Layer(ad, np.ones((120, 160), np.float32))
     sharp = composite(frame, layer, _state(H), marker=marker, relight=False).frame.astype(float)
-    moving = composite(frame, layer, _state(H), marker=marker, relight=False, motion=(8.0, 0.0)).frame.astype(float)
+    moving = composite(frame, layer, _state(H), marker=marker, relight=False, motion=Motion((8.0, 0.0))).frame.astype(float)
     grainy = composite(frame, layer, _state(H), marker=marker, relight=False, grain=True).frame.astype(float)
     inner = (slice(50, 130), slice(60, 180))
     # the lines keep their peak when sharp and spread out with a 6-px blur (100 + 155/6 or so)

@@ -50,15 +50,20 @@ def shading_field(rng: np.random.Generator, h: int, w: int, amplitude: float) ->
 
 
 def motion_blur(img: np.ndarray, length: float, angle: float) -> np.ndarray:
-    """Linear motion blur of ``length`` pixels at ``angle`` radians."""
-    k = int(np.ceil(length)) | 1
-    kernel = np.zeros((k, k), np.float32)
-    c = k // 2
-    dx, dy = np.cos(angle) * length / 2, np.sin(angle) * length / 2
-    cv2.line(kernel, (int(round(c - dx)), int(round(c - dy))),
-             (int(round(c + dx)), int(round(c + dy))), 1.0, 1, cv2.LINE_AA)
-    kernel /= kernel.sum()
-    return cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
+    """Linear motion blur of ``length`` pixels at ``angle`` radians: the mean of the picture
+    moved along a segment that long (a shutter open while it moved), sub-pixel exact: the
+    segment is sampled 4 times a pixel and each sample shared among its 4 nearest taps."""
+    n = max(2, int(np.ceil(4 * length)))
+    t = ((np.arange(n) + 0.5) / n - 0.5) * length
+    r = int(np.ceil(length / 2)) + 1
+    x, y = r + t * np.cos(angle), r + t * np.sin(angle)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    kernel = np.zeros((2 * r + 2, 2 * r + 2), np.float64)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            np.add.at(kernel, (y0 + dy, x0 + dx), wx * wy / n)
+    return cv2.filter2D(img, -1, kernel[:-1, :-1].astype(np.float32), borderType=cv2.BORDER_REFLECT)
 
 
 def apply_photometric(rng: np.random.Generator, img: np.ndarray, cfg: PhotometricConfig) -> np.ndarray:

@@ -1,0 +1,92 @@
+import cv2
+import numpy as np
+import pytest
+
+from markeredit.motionblur import Motion, Shutter
+from nm_core.synth.photometric import motion_blur
+from nm_core.synth.posters import make_poster
+
+
+def _marker(seed=3, h=120, w=160):
+    return make_poster(np.random.default_rng(seed), h, w).astype(np.float32)
+
+
+def _length(frame, marker, motion):
+    everywhere = np.ones(marker.shape[:2], bool)
+    return Shutter().length(frame, marker, everywhere, everywhere, Motion(motion))
+
+
+def test_the_frame_s_own_motion_blur_is_found():
+    marker = _marker()
+    blurred = motion_blur(marker, 6.0, 0.0)
+    assert _length(blurred, marker, (8.0, 0.0)) == pytest.approx(6.0, abs=0.6)   # 3/4 of the motion
+    assert _length(marker, marker, (8.0, 0.0)) == 0.0       # a sharp frame stays sharp
+    assert _length(blurred, marker, (0.5, 0.0)) == 0.0      # no motion, no blur
+    diagonal = motion_blur(marker, 10.0, np.pi / 4)
+    assert _length(diagonal, marker, (-7.0, -7.0)) == pytest.approx(10.0, abs=1.0)
+
+
+@pytest.mark.parametrize("camera", ["out of focus", "a pixel off", "compressed and noisy"])
+def test_a_soft_or_misregistered_frame_is_not_taken_for_motion_blur(camera):
+    """A hand-held camera's frame of a fast-moving print that is soft, or that the track puts
+    a pixel off, has no motion blur to give the insert: blurring it would smear the insert
+    along the motion and beyond the surface (the street sign's sharp pans got the whole motion)."""
+    marker = _marker(5)
+    if camera == "out of focus":
+        frame = cv2.GaussianBlur(marker, (0, 0), 1.5)
+    elif camera == "a pixel off":
+        frame = cv2.warpAffine(marker, np.float32([[1, 0, 1.0], [0, 1, 0.7]]), marker.shape[1::-1],
+                               borderMode=cv2.BORDER_REFLECT)
+    else:
+        ok, jpg = cv2.imencode(".jpg", np.clip(marker + np.random.default_rng(0).normal(0, 6, marker.shape), 0, 255)
+                               .astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 40])
+        frame = cv2.imdecode(jpg, cv2.IMREAD_UNCHANGED).astype(np.float32)
+    for motion in ((20.0, 0.0), (0.0, 14.0), (12.0, -12.0)):
+        assert _length(frame, marker, motion) < 2.0, motion
+
+
+def test_the_shutter_is_learned_over_frames():
+    """Frames of one camera (its shutter open half the frame interval) at changing speeds and
+    directions, with sensor noise: each frame gets half its motion, within a pixel and a half,
+    once a few frames have been seen."""
+    rng = np.random.default_rng(1)
+    marker = _marker(7)
+    everywhere = np.ones(marker.shape[:2], bool)
+    shutter, errors = Shutter(), []
+    for t in range(12):
+        speed, angle = rng.uniform(6, 20), rng.uniform(-np.pi, np.pi)
+        frame = motion_blur(marker, 0.5 * speed, angle) + rng.normal(0, 4, marker.shape).astype(np.float32)
+        L = shutter.length(frame, marker, everywhere, everywhere,
+                           Motion((speed * np.cos(angle), speed * np.sin(angle))))
+        errors.append(abs(L - 0.5 * speed))
+    assert max(errors[3:]) < 1.5, np.round(errors, 2)
+
+
+def test_a_turning_marker_is_read_along_each_part_s_own_motion():
+    """A marker turning about its centre, the shutter open the whole frame interval: the centre
+    hardly moves and each corner moves its own way. Read tile by tile along the motion there,
+    the frame says the shutter was open throughout."""
+    marker = _marker(9, 240, 320)
+    h, w = marker.shape[:2]
+    pad = 40
+    turn = lambda deg: np.vstack([cv2.getRotationMatrix2D((w / 2 + pad - 0.5, h / 2 + pad - 0.5), deg, 1.0)
+                                  @ np.array([[1, 0, pad], [0, 1, pad], [0, 0, 1.0]]), [0, 0, 1]])
+    size = (w + 2 * pad, h + 2 * pad)
+    frame = np.mean([cv2.warpPerspective(marker, turn(a), size, flags=cv2.INTER_LINEAR)
+                     for a in np.linspace(0.0, 4.0, 33)], axis=0)          # 4 degrees: ~11 px at a corner
+    now = turn(4.0)
+    expected = cv2.warpPerspective(marker, now, size, flags=cv2.INTER_LINEAR)
+    ys, xs = np.mgrid[:size[1], :size[0]]
+    p = cv2.perspectiveTransform(np.stack([xs, ys], -1).reshape(-1, 1, 2).astype(np.float64),
+                                 np.linalg.inv(now)).reshape(size[1], size[0], 2)
+    on = (p[..., 0] > 0) & (p[..., 0] < w - 1) & (p[..., 1] > 0) & (p[..., 1] < h - 1)
+    p[~on] = np.nan
+    c = np.array([w / 2 - 0.5, h / 2 - 0.5])
+    motion = Motion(tuple(cv2.perspectiveTransform(c.reshape(1, 1, 2), now)[0, 0]
+                          - cv2.perspectiveTransform(c.reshape(1, 1, 2), turn(0.0))[0, 0]), turn(0.0))
+    shutter = Shutter()
+    shutter.length(frame.astype(np.float32), expected, on, on, motion, motion.field(p, (0, 0)))
+    assert shutter.share == pytest.approx(1.0, abs=0.2)
+    alike = Shutter()       # read as if every part moved as the centre did: nothing to see
+    alike.length(frame.astype(np.float32), expected, on, on, motion)
+    assert alike.share < 0.5
