@@ -15,8 +15,8 @@ from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, 
 from nm_core.synth.photometric import motion_blur
 
 from .light import Light, estimate_light
-from .motionblur import Motion, Shutter
-from .occlusion import Judge, OcclusionMatte, channel_max, finite_points
+from .motionblur import MIN_LENGTH, Motion, Shutter, fitted_length
+from .occlusion import Blurs, Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
 from .warpmap import untangle
 
@@ -211,18 +211,22 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             clean = covered & ~rough
             light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
-            variants: tuple[np.ndarray, ...] = ()
-            L = 0.0
+            L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
-                L = (shutter or Shutter()).length(roi, expected, covered, clean, motion,
-                                                  motion.field(p, (x0, y0)))
+                L = (shutter or Shutter()).length(roi, expected, covered, clean, motion, p, (x0, y0))
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
+                sharp = expected
+                if occlusion is not None:
+                    # What the matte forgives is the blur that best explains the frame's values,
+                    # softness and misregistration included, and half and one and a half of it
+                    # (a turning or bending surface blurs unevenly), and none; only asked for
+                    # when something may cover the marker.
+                    def blurs() -> Blurs:
+                        F = fitted_length(roi, sharp, clean, motion.shift)
+                        lengths = {0.0, *(f * F for f in (0.5, 1.0, 1.5) if f * F >= MIN_LENGTH)} - {L}
+                        return Blurs(tuple(sharp if n == 0 else motion_blur(sharp, n, angle) for n in sorted(lengths)),
+                                     max(F, L) >= CHECKED_BLUR)
                 if L > 0:
-                    if occlusion is not None:
-                        # a turning or bending surface blurs unevenly: where the frame is blurred
-                        # at all, the matte may also find it sharper or more blurred than L
-                        variants = (expected, *(motion_blur(expected, f * L, angle) for f in (0.5, 1.5)
-                                                if f * L >= 1.5))
                     expected = motion_blur(expected, L, angle)
                     # premultiplied, so the outline blurs without dark fringes
                     ab = motion_blur(a, L, angle)
@@ -236,8 +240,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     second = lambda: judge.visibility(marker, frame, state.map if state.map is not None
                                                       else homography_map(state.homography, hm, wm))
                 matte = occlusion(roi, expected, np.where((border >= 0)[..., None], p, np.nan),
-                                  confidence=conf, variants=variants, judge=second,
-                                  judge_every=L >= CHECKED_BLUR)
+                                  confidence=conf, blurs=blurs,
+                                  judge=second)
             if relight:
                 col = light(col)
             if grain:

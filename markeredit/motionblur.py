@@ -9,14 +9,17 @@ import numpy as np
 from nm_core.geometry import apply_homography
 from nm_core.synth.photometric import motion_blur
 
+from .occlusion import CLEARLY_BETTER, channel_max
 from .tracker import TrackState
 
 SHARES = np.linspace(0.0, 1.0, 5)   # shares of the frame interval the shutter may stay open
-MEMORY = 0.9         # per frame, the weight the earlier frames' evidence keeps
+MEMORY = 0.9         # per reading, the weight the earlier readings keep
 MIN_LENGTH = 1.5     # frame pixels: a shorter blur is none
-MIN_PIXELS = 200     # marker pixels a frame needs to say anything about the blur
-CLEARLY = 0.02       # a longer blur must fit better by this (log units, per frame) than none
-TILE = 96            # frame pixels: a turning, zooming marker moves as one shift within a tile
+MIN_PIXELS = 50      # pixels (of the half-size copy) a tile needs to say anything about the blur
+CLEARLY = 0.02       # a longer blur must fit better by this (log units, per reading) than none
+TILE = 48            # half-size pixels: a turning, zooming marker moves as one shift within a tile
+WARM = 6             # the first frames are all read; then ...
+EVERY = 3            # ... every third (a shutter changes slowly, and reading costs)
 
 
 @dataclass(frozen=True)
@@ -29,14 +32,12 @@ class Motion:
     shift: tuple[float, float]
     before: np.ndarray | None = None
 
-    def field(self, p: np.ndarray, origin: tuple[int, int]) -> np.ndarray:
-        """The displacement ``(h, w, 2)`` of the pixels of a frame region at ``origin`` ``(x0,
-        y0)`` whose marker coordinates are ``p`` ``(h, w, 2)`` (NaN off the marker)."""
+    def field(self, p: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """The displacement ``(..., 2)`` of frame points ``xy`` ``(..., 2)`` whose marker
+        coordinates are ``p`` ``(..., 2)`` (NaN off the marker)."""
         if self.before is None:
             return np.broadcast_to(np.float64(self.shift), p.shape)
-        h, w = p.shape[:2]
-        ys, xs = np.mgrid[origin[1]:origin[1] + h, origin[0]:origin[0] + w]
-        return np.stack([xs, ys], -1) - apply_homography(self.before, p)
+        return xy - apply_homography(self.before, p)
 
 
 def anisotropy(luma: np.ndarray, angle: float, mask: np.ndarray) -> float:
@@ -44,9 +45,8 @@ def anisotropy(luma: np.ndarray, angle: float, mask: np.ndarray) -> float:
     energy across it, on the ``mask`` pixels. Motion blur along ``angle`` lowers it; defocus,
     a slight misregistration and compression act alike in every direction and leave it be,
     and the light cancels (a ratio)."""
-    g = cv2.GaussianBlur(luma, (0, 0), 1.0)     # sensor noise lifts every direction alike
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)[mask]
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)[mask]
+    gx = cv2.Sobel(luma, cv2.CV_32F, 1, 0, ksize=3)[mask]
+    gy = cv2.Sobel(luma, cv2.CV_32F, 0, 1, ksize=3)[mask]
     c, s = np.cos(angle), np.sin(angle)
     along, across = c * gx + s * gy, c * gy - s * gx
     return float(np.log((along @ along + 1e-3) / (across @ across + 1e-3)))
@@ -57,21 +57,24 @@ class Shutter:
     over the frames of a video: the motion blur a frame shows on the marker is that share of
     the marker's motion since the last frame (``length``).
 
-    Each frame is read by direction: the marker as printed, blurred along its motion by each
-    share in ``SHARES``, is compared with the frame by ``anisotropy``. Comparing pixel values
-    instead rewards any blur wherever the frame is soft or a pixel off (a blur along any
-    direction brings a smoothed guess closer), and a sharp hand-held clip got blurs of the
-    whole motion. The evidence of the frames is pooled (each weighing ``MEMORY`` less a frame
-    later): a camera's exposure changes slowly, and one frame's few pixels say little."""
+    A frame is read by direction, on a half-size copy (blurs too short to survive it are too
+    short to see) and in tiles, each along its own motion (a turning or zooming marker blurs
+    each part its own way): the marker as printed, blurred along the motion by each share in
+    ``SHARES``, is compared with the frame by ``anisotropy``. Comparing pixel values instead
+    rewards any blur wherever the frame is soft or a pixel off (a blur along any direction
+    brings a smoothed guess closer), and a sharp hand-held clip got blurs of the whole motion.
+    The readings are pooled (each weighing ``MEMORY`` less than the next): a camera's exposure
+    changes slowly, and one frame's few pixels say little."""
 
     def __init__(self, memory: float = MEMORY):
         self.memory = memory
         self.cost = np.zeros(len(SHARES))   # pooled misfit of each share
-        self.weight = 0.0                   # frames pooled (decayed)
+        self.weight = 0.0                   # readings pooled (decayed)
+        self.frames = 0                     # frames asked about
 
     @property
     def share(self) -> float:
-        """The share that fits the frames seen so far best (0 with no evidence, or none
+        """The share that fits the frames read so far best (0 with no reading, or none
         clearly better than 0); refined between the steps of ``SHARES``."""
         if self.weight <= 0:
             return 0.0
@@ -87,60 +90,92 @@ class Shutter:
         return s
 
     def length(self, frame: np.ndarray, expected: np.ndarray, surface: np.ndarray, usable: np.ndarray,
-               motion: Motion, moved: np.ndarray | None = None) -> float:
+               motion: Motion, p: np.ndarray | None = None, origin: tuple[int, int] = (0, 0)) -> float:
         """The motion blur (frame pixels, along ``motion.shift``) of this frame: ``frame``
         ``(h, w, 3)`` is read against the sharp ``expected`` marker there on the ``usable``
         pixels (not plainly covered) of the marker's ``surface`` ``(h, w)`` bool, and pooled
-        with the frames before. moved: each pixel's own displacement ``(h, w, 2)`` (see
-        ``Motion.field``; None: all moved by ``motion.shift``): the marker is read tile by tile,
-        each along its own motion, as a turning or zooming marker blurs each part its own way."""
-        speed = float(np.hypot(*motion.shift))
-        if moved is None:
-            moved = np.broadcast_to(np.float64(motion.shift), (*surface.shape, 2))
-        self._observe(frame, expected, surface, usable, moved)
-        L = self.share * speed
+        with the frames before. p: the marker coordinates ``(h, w, 2)`` of the region's pixels,
+        whose frame position is ``origin`` ``(x0, y0)`` on (each part's own motion follows from
+        them, see ``Motion.field``; None: every part moved by ``motion.shift``)."""
+        if self.frames < WARM or self.frames % EVERY == 0:
+            self._observe(frame, expected, surface, usable, motion, p, origin)
+        self.frames += 1
+        L = self.share * float(np.hypot(*motion.shift))
         return L if L >= MIN_LENGTH else 0.0
 
     def _observe(self, frame: np.ndarray, expected: np.ndarray, surface: np.ndarray, usable: np.ndarray,
-                 moved: np.ndarray) -> None:
-        speeds = np.hypot(moved[..., 0], moved[..., 1])
-        fastest = float(np.nanmax(np.where(surface, speeds, np.nan), initial=0.0)) if surface.any() else 0.0
-        if not np.isfinite(fastest) or fastest * SHARES[-1] < MIN_LENGTH:
+                 motion: Motion, p: np.ndarray | None, origin: tuple[int, int]) -> None:
+        h, w = surface.shape
+        if min(h, w) < 8:
+            return
+        hh, ww = h // 2, w // 2
+        half = lambda x: cv2.resize(x, (ww, hh), interpolation=cv2.INTER_AREA)
+        # the half-size grid's pixel centres, in frame pixels
+        ys, xs = np.mgrid[:hh, :ww] * 2.0 + 0.5
+        xy = np.stack([xs + origin[0], ys + origin[1]], -1)
+        pm = p[:2 * hh, :2 * ww].reshape(hh, 2, ww, 2, 2).mean((1, 3)) if p is not None else np.zeros((hh, ww, 2))
+        moved = (motion.field(pm, xy) if p is not None else np.broadcast_to(np.float64(motion.shift), (hh, ww, 2))) / 2
+        surf = half(surface.astype(np.float32)) > 0.99
+        fastest = float(np.hypot(moved[..., 0], moved[..., 1])[surf].max(initial=0.0))
+        if not np.isfinite(fastest) or fastest * SHARES[-1] < MIN_LENGTH / 2:
             return
         # away from the outline by half the longest blur (the expected marker is blurred with
-        # the black beyond it there) and from plainly covered pixels by the filters' reach
+        # the black beyond it there) and from plainly covered pixels by the filter's reach
         k = np.ones((3, 3), np.uint8)
-        reach = int(np.ceil(min(fastest, 4 * TILE) * SHARES[-1] / 2)) + 2
-        mask = (cv2.erode(surface.astype(np.uint8), k, iterations=reach)
-                & cv2.erode(usable.astype(np.uint8), k, iterations=2)).astype(bool)
-        if mask.sum() < MIN_PIXELS:
-            return
-        seen_luma, sharp_luma = frame.mean(-1, dtype=np.float32), expected.mean(-1, dtype=np.float32)
-        h, w = mask.shape
+        reach = int(np.ceil(min(fastest, TILE) * SHARES[-1] / 2)) + 1
+        mask = (cv2.erode(surf.astype(np.uint8), k, iterations=reach)
+                & cv2.erode((half(usable.astype(np.float32)) > 0.99).astype(np.uint8), k)).astype(bool)
+        luma = lambda x: half((x[..., 0] + x[..., 1] + x[..., 2]).astype(np.float32))   # 3 x luma: a ratio
+        seen_luma, sharp_luma = luma(frame), luma(expected)
         cost, used = np.zeros(len(SHARES)), 0
-        for ty in range(0, h, TILE):
-            for tx in range(0, w, TILE):
+        for ty in range(0, hh, TILE):
+            for tx in range(0, ww, TILE):
                 m = mask[ty:ty + TILE, tx:tx + TILE]
                 n = int(m.sum())
                 if n < MIN_PIXELS:
                     continue
                 dx, dy = moved[ty:ty + TILE, tx:tx + TILE][m].mean(0)
                 speed, angle = float(np.hypot(dx, dy)), float(np.arctan2(dy, dx))
-                if not np.isfinite(speed) or speed * SHARES[-1] < MIN_LENGTH:
+                if not np.isfinite(speed) or speed * SHARES[-1] < MIN_LENGTH / 2:
                     continue
-                pad = int(np.ceil(speed / 2)) + 4
+                pad = int(np.ceil(speed / 2)) + 2
                 y0, x0 = max(ty - pad, 0), max(tx - pad, 0)
                 crop = (slice(y0, ty + TILE + pad), slice(x0, tx + TILE + pad))
                 inner = np.zeros(mask[crop].shape, bool)
                 inner[ty - y0:ty - y0 + m.shape[0], tx - x0:tx - x0 + m.shape[1]] = m
-                seen, sharp = anisotropy(seen_luma[crop], angle, inner), sharp_luma[crop]
-                fits = [anisotropy(sharp if f * speed < MIN_LENGTH else motion_blur(sharp, f * speed, angle),
+                sharp = sharp_luma[crop]
+                fits = [anisotropy(sharp if f * speed < MIN_LENGTH / 2 else motion_blur(sharp, f * speed, angle),
                                    angle, inner) for f in SHARES]
-                cost += n * np.abs(np.array(fits) - seen)
+                cost += n * np.abs(np.array(fits) - anisotropy(seen_luma[crop], angle, inner))
                 used += n
         if used:
             self.cost = self.memory * self.cost + cost / used
             self.weight = self.memory * self.weight + 1.0
+
+
+def fitted_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
+                  shift: tuple[float, float]) -> float:
+    """The blur (frame pixels) along ``shift`` (the marker's displacement since the last
+    frame) whose blur of the sharp ``expected`` marker ``(h, w, 3)`` brings it closest to
+    ``frame``'s values on the ``usable`` pixels: 0, 1/4, ... 1 of the displacement, 0 unless a
+    longer blur fits clearly better. What the occlusion matte must forgive: it also takes a
+    soft frame or a pixel's misregistration for blur, which is right for judging cover (when
+    unsure, the edit shows) and wrong for the insert (see ``Shutter``)."""
+    speed = float(np.hypot(*shift))
+    angle = float(np.arctan2(shift[1], shift[0]))
+    inner = cv2.erode(usable.astype(np.uint8), np.ones((3, 3), np.uint8),
+                      iterations=int(np.ceil(speed / 2)) + 1).astype(bool)
+    if speed < MIN_LENGTH or inner.sum() < 50:
+        return 0.0
+    best, best_err = 0.0, float(channel_max(np.abs(frame - expected))[inner].mean())
+    for f in SHARES[1:]:
+        L = f * speed
+        if L < MIN_LENGTH:
+            continue
+        err = float(channel_max(np.abs(frame - motion_blur(expected, L, angle)))[inner].mean())
+        if err < CLEARLY_BETTER * best_err:
+            best, best_err = L, err
+    return best
 
 
 def marker_motion(prev: TrackState | None, state: TrackState, marker_hw: tuple[int, int]) -> Motion | None:

@@ -59,6 +59,17 @@ class OcclusionConfig:
     confirm: float = 0.05   # share of a covered blob the judge must see hidden for it to stay
 
 
+@dataclass(frozen=True)
+class Blurs:
+    """The blurs besides the expected marker's own that an uncovered marker may show in a
+    frame, as the matte must forgive them: ``variants``, the expected marker under each
+    ``(h, w, 3)``; ``strong``: the frame is blurred enough that every blob found is asked
+    about (see ``OcclusionMatte._confirmed``)."""
+
+    variants: tuple[np.ndarray, ...] = ()
+    strong: bool = True
+
+
 class Judge(Protocol):
     """A second opinion on what covers the marker (``nm_core.NeuralMatcher`` is one: its
     visibility head, trained on occluders pasted over markers)."""
@@ -297,22 +308,21 @@ class OcclusionMatte:
 
     def __call__(self, frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray, confidence: np.ndarray | None = None,
-                 variants: tuple[np.ndarray, ...] = (),
-                 judge: Callable[[], np.ndarray] | None = None, judge_every: bool = True) -> np.ndarray:
+                 blurs: Callable[[], Blurs] | None = None,
+                 judge: Callable[[], np.ndarray] | None = None) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
         confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
-        variants: other blurs of ``expected`` the frame may show here and there (a motion-
-        blurred frame's surface blurs unevenly as it turns or bends); judge: the marker's
-        visibility ``(Hm, Wm)`` from a second opinion (see ``Judge``), asked for only when
-        something is found to cover the marker; judge_every: about every blob found, else only
-        about those away from the outline (see ``_confirmed``).
+        blurs: the other blurs of ``expected`` the frame may show here and there (``Blurs``; a
+        motion-blurred frame's surface blurs unevenly as it turns or bends), asked for only
+        when something may cover the marker (None: none, and every blob is asked about);
+        judge: the marker's visibility ``(Hm, Wm)`` from a second opinion (see ``Judge``),
+        asked for only when something is found to cover the marker.
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         if self.grey:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)
-            variants = tuple(grey(v) for v in variants)
         on = finite_points(p)
         sharp = expected
         # The frame must leave the envelope of the marker's values within a few pixels to
@@ -329,6 +339,8 @@ class OcclusionMatte:
         tol = cfg.noise + cfg.edge * contrast
         if self._nothing_covers(off / tol, on):
             return self._clear(on)
+        other = blurs() if blurs is not None else Blurs()
+        variants = tuple(grey(v) for v in other.variants) if self.grey else other.variants
         for e in (*self._defocus(frame, sharp, on), *variants):
             off = np.minimum(off, off_by(e))
         # a highlight's white is judged against the noise alone: the print's contrast
@@ -360,7 +372,7 @@ class OcclusionMatte:
             core, coming = self._entered(core, on, was, on & self.coming[cy, cx])
         self.fresh = False
         if judge is not None and core.any():
-            core = self._confirmed(core, on, p, judge, judge_every)
+            core = self._confirmed(core, on, p, judge, other.strong)
         core = cv2.morphologyEx(core, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)

@@ -149,7 +149,7 @@ def test_in_a_sharp_frame_only_what_appears_inside_the_surface_is_checked():
     """Something crossing the outline of a sharp frame is plainly in front and needs no second
     opinion (the network finds less of a sharp occluder than the matte); a blob inside the
     surface, away from the outline, is still checked."""
-    from markeredit.occlusion import OcclusionMatte
+    from markeredit.occlusion import Blurs, OcclusionMatte
 
     marker = make_poster(np.random.default_rng(4), 120, 160).astype(np.float32)
     frame = marker.copy()
@@ -158,7 +158,8 @@ def test_in_a_sharp_frame_only_what_appears_inside_the_surface_is_checked():
     p = np.stack(np.meshgrid(np.arange(160), np.arange(120)), -1).astype(np.float32)
     asked = []
     seen = lambda: (asked.append(1), np.ones((120, 160), np.float32))[1]
-    run = lambda f, every: OcclusionMatte((120, 160), still=True)(f, marker, p, judge=seen, judge_every=every)
+    run = lambda f, every: OcclusionMatte((120, 160), still=True)(f, marker, p, judge=seen,
+                                                                       blurs=lambda: Blurs((), every))
     sharp = run(frame, False)
     assert sharp[70:115, 5:35].mean() > 0.9 and sharp[35:65, 95:125].mean() < 0.01 and len(asked) == 1
     blurred = run(frame, True)

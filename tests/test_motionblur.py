@@ -85,7 +85,7 @@ def test_a_turning_marker_is_read_along_each_part_s_own_motion():
     motion = Motion(tuple(cv2.perspectiveTransform(c.reshape(1, 1, 2), now)[0, 0]
                           - cv2.perspectiveTransform(c.reshape(1, 1, 2), turn(0.0))[0, 0]), turn(0.0))
     shutter = Shutter()
-    shutter.length(frame.astype(np.float32), expected, on, on, motion, motion.field(p, (0, 0)))
+    shutter.length(frame.astype(np.float32), expected, on, on, motion, p)
     assert shutter.share == pytest.approx(1.0, abs=0.2)
     alike = Shutter()       # read as if every part moved as the centre did: nothing to see
     alike.length(frame.astype(np.float32), expected, on, on, motion)
