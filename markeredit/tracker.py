@@ -18,7 +18,9 @@ import numpy as np
 
 from nm_core import Correspondence
 from nm_core.correspondence import VISIBLE, Matcher
-from nm_core.geometry import apply_homography, is_homography_map, map_corners, marker_corners
+from nm_core.geometry import (apply_homography, homography_map, inside, is_homography_map, map_corners,
+                              marker_corners)
+from nm_core.metrics import band_correlation
 
 from .outline import Outline
 from .warpmap import untangle
@@ -75,6 +77,10 @@ def _fit_centre(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
     return np.linalg.lstsq(A, y, rcond=None)[0][0]
 
 
+SMOOTH_CHECKED = 0.25   # frame pixels: a smoothing that moves a corner further is checked ...
+SMOOTH_WORSE = 0.03     # ... and undone where it shows the marker worse by this (band correlation)
+
+
 class Smoother:
     """Fixed-lag smoothing of the marker's corners (Savitzky-Golay, in a stream).
 
@@ -82,14 +88,23 @@ class Smoother:
     corners of the ``radius`` frames before and after it (within the same visible run), so the
     output is ``radius`` frames behind the input. A centred fit does not lag behind motion
     (it is exact for motion of its degree) while averaging the measurement noise away.
+
+    A hand-held camera's shake is motion that no low-degree fit follows: smoothed away, it
+    left the street sign's track 3.5 px (median) off the sign. So where the frames are pushed
+    with the states and the smoothing moves a corner by more than ``SMOOTH_CHECKED`` px, the
+    smoothed placement is kept only if it shows the marker (``band_correlation``) about as well
+    as the measured one; else the frame keeps its measurement.
     """
 
-    def __init__(self, marker_hw: tuple[int, int], radius: int = 3, degree: int = 2):
-        self.hw, self.radius, self.degree = marker_hw, radius, degree
-        self.buf: list = []      # (payload, state) awaiting their future neighbours
+    def __init__(self, marker_hw: tuple[int, int], radius: int = 3, degree: int = 2,
+                 marker: np.ndarray | None = None):
+        """marker: the marker as printed ``(Hm, Wm, 3)``, to check the smoothing against the
+        frames (None: not checked)."""
+        self.hw, self.radius, self.degree, self.marker = marker_hw, radius, degree, marker
+        self.buf: list = []      # (payload, state, frame) awaiting their future neighbours
         self.past: list = []     # the last ``radius`` emitted raw states, as past context
 
-    def _smooth(self, i: int, window: list[TrackState]) -> TrackState:
+    def _smooth(self, i: int, window: list[TrackState], frame: np.ndarray | None) -> TrackState:
         s = window[i]
         if not s.visible or self.radius == 0:
             return s
@@ -113,8 +128,22 @@ class Smoother:
         # the measured corners, smoothed over the same frames
         measured = np.stack([(w.corners if w.corners is not None else c).reshape(-1)
                              for w, c in zip(window[lo:hi + 1], corners[lo:hi + 1])])
-        return replace(s, homography=H / H[2, 2], map=m,
-                       corners=_fit_centre(t, measured, self.degree).reshape(4, 2))
+        out = replace(s, homography=H / H[2, 2], map=m,
+                      corners=_fit_centre(t, measured, self.degree).reshape(4, 2))
+        checked = frame is not None and self.marker is not None \
+            and float(np.linalg.norm(smooth - raw, axis=1).max()) > SMOOTH_CHECKED
+        if checked and self._shows(s, frame) > self._shows(out, frame) + SMOOTH_WORSE:
+            return s
+        return out
+
+    def _shows(self, s: TrackState, frame: np.ndarray) -> float:
+        """How well ``s`` places the marker on ``frame``: the band correlation along its map."""
+        hm, wm = self.hw
+        m = s.map if s.map is not None else homography_map(s.homography, hm, wm)
+        valid = inside(m, *frame.shape[:2])
+        if s.confidence is not None:
+            valid &= s.confidence >= VISIBLE
+        return band_correlation(self.marker, frame, m, valid) if valid.any() else -1.0
 
     @staticmethod
     def _joined(a, b, later: TrackState) -> bool:
@@ -125,19 +154,20 @@ class Smoother:
         size = np.linalg.norm(a[2] - a[0])
         return float(np.abs(b - a).max()) < max(30.0, 0.2 * size)
 
-    def push(self, payload, state: TrackState) -> list:
-        """Add the next frame's raw state; returns the ``(payload, smoothed state)`` pairs that
-        are now final (one per call once the lag is filled)."""
-        self.buf.append((payload, state))
+    def push(self, payload, state: TrackState, frame: np.ndarray | None = None) -> list:
+        """Add the next frame's raw state (and the frame, to check the smoothing against);
+        returns the ``(payload, smoothed state)`` pairs that are now final (one per call once
+        the lag is filled)."""
+        self.buf.append((payload, state, frame))
         if len(self.buf) <= self.radius:
             return []
         return [self._emit()]
 
     def _emit(self):
-        window = self.past + [st for _, st in self.buf]
+        window = self.past + [st for _, st, _ in self.buf]
         i = len(self.past)
-        payload, raw = self.buf.pop(0)
-        out = (payload, self._smooth(i, window[: i + 1 + self.radius]))
+        payload, raw, frame = self.buf.pop(0)
+        out = (payload, self._smooth(i, window[: i + 1 + self.radius], frame))
         self.past = (self.past + [raw])[-self.radius:] if self.radius else []
         return out
 
@@ -149,27 +179,19 @@ class Smoother:
         return out
 
 
-def smoothed(pairs, marker_hw: tuple[int, int], config: "TrackerConfig"):
-    """Yield ``(payload, state)`` in order with the states smoothed (see Smoother)."""
-    sm = Smoother(marker_hw, config.smooth_radius if config.smooth else 0, config.smooth_degree)
-    for payload, state in pairs:
-        yield from sm.push(payload, state)
-    yield from sm.flush()
-
-
 def track_many(items, trackers: list["MarkerTracker"], config: "TrackerConfig"):
     """Several markers through one stream: ``items`` yields ``(payload, frame)``; yields
     ``(payload, [smoothed state of each tracker])`` in order. All smoothers share the same
     fixed lag, so their outputs stay aligned frame by frame."""
     r = config.smooth_radius if config.smooth else 0
-    sms = [Smoother(t.marker.shape[:2], r, config.smooth_degree) for t in trackers]
+    sms = [Smoother(t.marker.shape[:2], r, config.smooth_degree, t.marker) for t in trackers]
 
     def aligned(outs):
         for got in zip(*outs):
             yield got[0][0], [s for _, s in got]
 
     for payload, frame in items:
-        yield from aligned([sm.push(payload, t.update(frame)) for sm, t in zip(sms, trackers)])
+        yield from aligned([sm.push(payload, t.update(frame), frame) for sm, t in zip(sms, trackers)])
     yield from aligned([sm.flush() for sm in sms])
 
 

@@ -85,3 +85,31 @@ def test_the_tracker_follows_a_cut_and_a_marker_that_leaves_and_returns():
             err = np.abs(marker_corners(s.homography, 150, 200) - marker_corners(H, 150, 200)).max()
             assert err < 1.5, (i, err)
         assert s.reacquired == (i in (0, 3, 5, 6)), i
+
+
+def test_a_hand_held_camera_s_shake_is_kept_not_smoothed_away():
+    """A sharp clip whose camera shakes by a few pixels from frame to frame (a hand's jerks):
+    no low-degree fit over 7 frames follows that, and the smoothed track was pixels off the
+    print. Checked against the frames, the smoothing keeps the measured placement there; a
+    smooth drift is still smoothed as before (the other tests)."""
+    import nm_core
+    from nm_core.synth.flyingmarkers import render
+    from nm_core.synth.pool import _skimage_photos
+    from nm_core.synth.posters import make_poster
+    from nm_core.synth.warps import Warp
+    from markeredit.tracker import MarkerTracker, TrackerConfig, track_many
+
+    photos = _skimage_photos("test")
+    poster = make_poster(np.random.default_rng(6), 150, 200, list(photos))
+    bg = cv2.resize(photos[1], (480, 360), interpolation=cv2.INTER_AREA)
+    rng = np.random.default_rng(2)
+    shake = np.cumsum(rng.normal(0, 3.0, (24, 2)), 0) + rng.normal(0, 3.0, (24, 2))
+    poses = [np.array([[1.1, 0.08, 130 + 2 * i + dx], [-0.06, 1.05, 90 + dy], [0, 0, 1.0]])
+             for i, (dx, dy) in enumerate(shake)]
+    frames = [render(poster, bg, Warp(H, (150, 200), None, "tps"))[0] for H in poses]
+    config = TrackerConfig(outline=False)
+    tr = MarkerTracker(nm_core.load_matcher("sift-h+flow"), poster, 30, config, shown=True)
+    out = [states[0] for _, states in track_many(((i, f) for i, f in enumerate(frames)), [tr], config)]
+    err = [np.abs(marker_corners(s.homography, 150, 200) - marker_corners(H, 150, 200)).max()
+           for s, H in zip(out, poses)]
+    assert max(err) < 1.0 and np.median(err) < 0.2, np.round(err, 2)
