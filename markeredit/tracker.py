@@ -7,7 +7,9 @@ are then smoothed by ``Smoother``: fixed-lag Savitzky-Golay smoothing of the fou
 which does not lag behind motion because the fit is centred (the output is a few frames
 behind the input, the content is not). The smoothing is applied to the dense map as the
 homography that moves the raw corners to the smoothed ones, so bends survive it; a bent
-marker's corners, measured on its outline (``outline.py``), are smoothed alongside.
+marker's corners, measured on its outline (``outline.py``), are smoothed alongside. Where the
+smoothing would show the marker worse in the frame than the measurement (a hand-held camera's
+shake), the frame keeps its measurement.
 """
 from __future__ import annotations
 
