@@ -30,7 +30,11 @@ share of frames below 0.8):
   a frame with a footprint and no track is all spill;
 - *flicker*: RMS of the second difference over time of the edit's mean luma in the
   occlusion-on output (a light estimate or a matte that wobbles shows here);
-- frames lost (the track did not see the surface) and frames per second (start-up included).
+- frames lost (the track did not see the surface) and frames per second (start-up included);
+- *alignment* of the track: per frame, the band correlation (``nm_core.metrics``) of the
+  surface as cropped from frame 0 with the frame pulled back along the track's map (median and
+  5th percentile). Survival cannot see a track that slides over the surface, as both outputs
+  slide alike; alignment can: a few pixels off, the print's detail no longer lines up.
 
 Frames listed as ``crossed`` (something real passes in front of the edit there, judged by
 eye) are reported apart: a low survival there is the occluder kept in front, as it should be.
@@ -53,7 +57,9 @@ import cv2
 import numpy as np
 
 from markeredit.video import VideoWriter, probe, read_frames
-from nm_core.images import save_image
+from nm_core.geometry import inside
+from nm_core.images import load_image, save_image
+from nm_core.metrics import band_correlation
 
 FOOTPRINT = 24     # levels an output pixel must move from the input to be part of the edit
 SPILL_PX = 3.0     # frame pixels beyond the tracked outline that still count as on it
@@ -166,6 +172,25 @@ def outlines(maps: Path, frame_hw: tuple[int, int], marker_hw: tuple[int, int]) 
         mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
         out.append(mask.astype(bool))
     return out
+
+
+def alignment(video: Path, marker: Path, maps: Path) -> np.ndarray:
+    """Per frame, the band correlation of ``marker`` (the surface as in frame 0) with the frame
+    pulled back along the track's map (``maps``, sampled every ``stride`` marker pixels and
+    interpolated back to every pixel); NaN where the track did not see the surface."""
+    z = np.load(maps)
+    grids, s = z["maps_0"], int(z["stride"])
+    mk = load_image(marker)
+    hm, wm = mk.shape[:2]
+    mx, my = np.meshgrid(np.arange(wm, dtype=np.float32) / s, np.arange(hm, dtype=np.float32) / s)
+    out = []
+    for g, f in zip(grids, read_frames(video)):
+        if not np.isfinite(g).all():
+            out.append(np.nan)
+            continue
+        m = cv2.remap(g.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out.append(band_correlation(mk, f, m, inside(m, *f.shape[:2])))
+    return np.array(out)
 
 
 def footprint(diff: np.ndarray) -> np.ndarray:
@@ -282,17 +307,21 @@ def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: 
         spill = np.array(s.spill)
         spilled = int((spill > 0).sum())
         for i in range(len(surv)):
-            rows.append([stem, cmd, i, s.footprint[i], f"{surv[i]:.4f}", s.spill[i], int(crossed[i])])
+            rows.append([stem, cmd, i, s.footprint[i], f"{surv[i]:.4f}", s.spill[i], int(crossed[i]), ""])
         cross = surv[crossed[:len(surv)] & np.isfinite(surv)]
         cross_txt = f"{np.median(cross):.3f}" if len(cross) else "-"
         lines.append(f"| {stem} | {cmd} | {med:.3f} | {p5:.3f} | {below:.3f} | {np.nanmin(free):.3f} | "
                      f"{spilled} ({int(spill.max())} px) | {cross_txt} | {flicker(s.luma):.2f} | {lost} | "
-                     f"{info.frames / runs['on']:.1f} |")
+                     f"{info.frames / runs['on']:.1f} | |")
         order = np.argsort(np.nan_to_num(free, nan=2.0))
         picks = sorted(set(order[:4].tolist()) | set(np.argsort(-spill)[:1].tolist() if spilled else [])
                        | set(np.flatnonzero(crossed)[len(np.flatnonzero(crossed)) // 2:][:1].tolist()))
         worst_sheet(video, d / f"{cmd}_off.mp4", d / f"{cmd}_on.mp4", picks, out / f"{stem}_{cmd}_worst.png")
-    lines.append(f"| {stem} | track | | | | | | | | {lost} | {info.frames / t_track:.1f} |")
+    fit = alignment(video, marker, d / "maps.npz")
+    for i, v in enumerate(fit):
+        rows.append([stem, "track", i, "", "", "", int(crossed[i]), f"{v:.4f}"])
+    lines.append(f"| {stem} | track | | | | | | | | {lost} | {info.frames / t_track:.1f} | "
+                 f"{np.nanmedian(fit):.3f} / {np.nanpercentile(fit, 5):.3f} |")
     return lines
 
 
@@ -321,13 +350,13 @@ def main() -> None:
         lines += run_clip(c, out, a.frames, a.method, ad, rows)
     with open(out / "per_frame.csv", "w", newline="") as f:
         wr = csv.writer(f)
-        wr.writerow(["clip", "command", "frame", "footprint", "survival", "spill", "crossed"])
+        wr.writerow(["clip", "command", "frame", "footprint", "survival", "spill", "crossed", "alignment"])
         wr.writerows(rows)
     print(f"method: {a.method or 'default'}; survival over frames where nothing crosses the edit; "
           f"spill: frames with footprint pixels more than {SPILL_PX:g} px outside the outline (most pixels)")
     print("| clip | command | survival median | 5th pct | share < 0.8 | worst | spill frames | "
-          "survival where crossed | flicker | frames lost | fps |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "survival where crossed | flicker | frames lost | fps | track alignment median / 5th pct |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(lines))
     print(f"per-frame values in {out / 'per_frame.csv'}; worst frames in {out}/*_worst.png")
 
