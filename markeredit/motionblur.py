@@ -18,6 +18,8 @@ MIN_LENGTH = 1.5     # frame pixels: a shorter blur is none
 MIN_PIXELS = 50      # pixels (of the half-size copy) a tile needs to say anything about the blur
 CLEARLY = 0.02       # a longer blur must fit better by this (log units, per reading) than none
 TILE = 48            # half-size pixels: a turning, zooming marker moves as one shift within a tile
+ALIKE = 0.2          # ... and where no part's motion is further than this share of the fastest from
+                     # the mean, the whole marker is one tile
 WARM = 6             # the first frames are all read; then ...
 EVERY = 3            # ... every third (a shutter changes slowly, and reading costs)
 
@@ -110,11 +112,11 @@ class Shutter:
             return
         hh, ww = h // 2, w // 2
         half = lambda x: cv2.resize(x, (ww, hh), interpolation=cv2.INTER_AREA)
-        # the half-size grid's pixel centres, in frame pixels
-        ys, xs = np.mgrid[:hh, :ww] * 2.0 + 0.5
-        xy = np.stack([xs + origin[0], ys + origin[1]], -1)
-        pm = p[:2 * hh, :2 * ww].reshape(hh, 2, ww, 2, 2).mean((1, 3)) if p is not None else np.zeros((hh, ww, 2))
-        moved = (motion.field(pm, xy) if p is not None else np.broadcast_to(np.float64(motion.shift), (hh, ww, 2))) / 2
+        if p is None:
+            moved = np.broadcast_to(np.float64(motion.shift) / 2, (hh, ww, 2))
+        else:   # each half-size pixel's motion, read at one of its 4 frame pixels
+            ys, xs = np.mgrid[:hh, :ww] * 2
+            moved = motion.field(p[:2 * hh:2, :2 * ww:2], np.stack([xs + origin[0], ys + origin[1]], -1)) / 2
         surf = half(surface.astype(np.float32)) > 0.99
         fastest = float(np.hypot(moved[..., 0], moved[..., 1])[surf].max(initial=0.0))
         if not np.isfinite(fastest) or fastest * SHARES[-1] < MIN_LENGTH / 2:
@@ -127,20 +129,23 @@ class Shutter:
                 & cv2.erode((half(usable.astype(np.float32)) > 0.99).astype(np.uint8), k)).astype(bool)
         luma = lambda x: half((x[..., 0] + x[..., 1] + x[..., 2]).astype(np.float32))   # 3 x luma: a ratio
         seen_luma, sharp_luma = luma(frame), luma(expected)
+        # where the marker moves nearly as one (a pan), one tile is as good as many
+        d = moved[mask]
+        tile = TILE if float(np.abs(d - d.mean(0)).max(initial=0.0)) > ALIKE * fastest else max(hh, ww)
         cost, used = np.zeros(len(SHARES)), 0
-        for ty in range(0, hh, TILE):
-            for tx in range(0, ww, TILE):
-                m = mask[ty:ty + TILE, tx:tx + TILE]
+        for ty in range(0, hh, tile):
+            for tx in range(0, ww, tile):
+                m = mask[ty:ty + tile, tx:tx + tile]
                 n = int(m.sum())
                 if n < MIN_PIXELS:
                     continue
-                dx, dy = moved[ty:ty + TILE, tx:tx + TILE][m].mean(0)
+                dx, dy = moved[ty:ty + tile, tx:tx + tile][m].mean(0)
                 speed, angle = float(np.hypot(dx, dy)), float(np.arctan2(dy, dx))
                 if not np.isfinite(speed) or speed * SHARES[-1] < MIN_LENGTH / 2:
                     continue
                 pad = int(np.ceil(speed / 2)) + 2
                 y0, x0 = max(ty - pad, 0), max(tx - pad, 0)
-                crop = (slice(y0, ty + TILE + pad), slice(x0, tx + TILE + pad))
+                crop = (slice(y0, ty + tile + pad), slice(x0, tx + tile + pad))
                 inner = np.zeros(mask[crop].shape, bool)
                 inner[ty - y0:ty - y0 + m.shape[0], tx - x0:tx - x0 + m.shape[1]] = m
                 sharp = sharp_luma[crop]

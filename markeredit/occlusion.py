@@ -334,7 +334,7 @@ class OcclusionMatte:
             return channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
 
         off = off_by(sharp)
-        luma = sharp.mean(-1)
+        luma = (sharp[..., 0] + sharp[..., 1] + sharp[..., 2]) / 3   # (a last-axis mean is several times slower)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
         tol = cfg.noise + cfg.edge * contrast
         if self._nothing_covers(off / tol, on):
