@@ -213,7 +213,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
-                L = (shutter or Shutter()).length(roi, expected, covered, clean, motion, p, (x0, y0))
+                L = (shutter or Shutter()).length(roi, expected, covered, clean, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 sharp = expected
                 if occlusion is not None:

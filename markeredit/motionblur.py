@@ -24,22 +24,24 @@ WARM = 6             # the first frames are all read; then ...
 EVERY = 3            # ... every third (a shutter changes slowly, and reading costs)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Motion:
     """How the marker moved since the last frame: its centre's displacement ``shift`` ``(dx,
-    dy)`` (frame pixels; the insert is blurred along it), and the last frame's marker->frame
-    homography ``before`` ``(3, 3)``, from which each point's own displacement follows (None:
-    every point moved by ``shift``)."""
+    dy)`` (frame pixels; the insert is blurred along it), and the marker->frame homographies
+    of the last frame and this one, ``before`` and ``now`` ``(3, 3)``, from which each point's
+    own displacement follows (None: every point moved by ``shift``)."""
 
     shift: tuple[float, float]
     before: np.ndarray | None = None
+    now: np.ndarray | None = None
 
-    def field(self, p: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """The displacement ``(..., 2)`` of frame points ``xy`` ``(..., 2)`` whose marker
-        coordinates are ``p`` ``(..., 2)`` (NaN off the marker)."""
-        if self.before is None:
-            return np.broadcast_to(np.float64(self.shift), p.shape)
-        return xy - apply_homography(self.before, p)
+    def field(self, p: np.ndarray) -> np.ndarray:
+        """The displacement ``(..., 2)`` of the marker points ``p`` ``(..., 2)`` (NaN where
+        ``p`` is); both ends through the homographies, so that a bent map's own offset from
+        its homography is not taken for motion."""
+        if self.before is None or self.now is None:
+            return np.where(np.isfinite(p), np.float64(self.shift), np.nan)
+        return apply_homography(self.now, p) - apply_homography(self.before, p)
 
 
 def anisotropy(luma: np.ndarray, angle: float, mask: np.ndarray) -> float:
@@ -92,21 +94,21 @@ class Shutter:
         return s
 
     def length(self, frame: np.ndarray, expected: np.ndarray, surface: np.ndarray, usable: np.ndarray,
-               motion: Motion, p: np.ndarray | None = None, origin: tuple[int, int] = (0, 0)) -> float:
+               motion: Motion, p: np.ndarray | None = None) -> float:
         """The motion blur (frame pixels, along ``motion.shift``) of this frame: ``frame``
         ``(h, w, 3)`` is read against the sharp ``expected`` marker there on the ``usable``
-        pixels (not plainly covered) of the marker's ``surface`` ``(h, w)`` bool, and pooled
-        with the frames before. p: the marker coordinates ``(h, w, 2)`` of the region's pixels,
-        whose frame position is ``origin`` ``(x0, y0)`` on (each part's own motion follows from
-        them, see ``Motion.field``; None: every part moved by ``motion.shift``)."""
+        pixels (not plainly covered) of ``surface`` ``(h, w)`` bool (where the layer covers the
+        marker fully), and pooled with the frames before. p: the marker coordinates ``(h, w,
+        2)`` of the region's pixels (each part's own motion follows from them, see
+        ``Motion.field``; None: every part moved by ``motion.shift``)."""
         if self.frames < WARM or self.frames % EVERY == 0:
-            self._observe(frame, expected, surface, usable, motion, p, origin)
+            self._observe(frame, expected, surface, usable, motion, p)
         self.frames += 1
         L = self.share * float(np.hypot(*motion.shift))
         return L if L >= MIN_LENGTH else 0.0
 
     def _observe(self, frame: np.ndarray, expected: np.ndarray, surface: np.ndarray, usable: np.ndarray,
-                 motion: Motion, p: np.ndarray | None, origin: tuple[int, int]) -> None:
+                 motion: Motion, p: np.ndarray | None) -> None:
         h, w = surface.shape
         if min(h, w) < 8:
             return
@@ -115,18 +117,18 @@ class Shutter:
         if p is None:
             moved = np.broadcast_to(np.float64(motion.shift) / 2, (hh, ww, 2))
         else:   # each half-size pixel's motion, read at one of its 4 frame pixels
-            ys, xs = np.mgrid[:hh, :ww] * 2
-            moved = motion.field(p[:2 * hh:2, :2 * ww:2], np.stack([xs + origin[0], ys + origin[1]], -1)) / 2
-        surf = half(surface.astype(np.float32)) > 0.99
+            moved = motion.field(p[:2 * hh:2, :2 * ww:2]) / 2
+        surf = (half(surface.astype(np.float32)) > 0.99) & np.isfinite(moved).all(-1)
         fastest = float(np.hypot(moved[..., 0], moved[..., 1])[surf].max(initial=0.0))
-        if not np.isfinite(fastest) or fastest * SHARES[-1] < MIN_LENGTH / 2:
+        if fastest * SHARES[-1] < MIN_LENGTH / 2:
             return
         # away from the outline by half the longest blur (the expected marker is blurred with
         # the black beyond it there) and from plainly covered pixels by the filter's reach
         k = np.ones((3, 3), np.uint8)
         reach = int(np.ceil(min(fastest, TILE) * SHARES[-1] / 2)) + 1
-        mask = (cv2.erode(surf.astype(np.uint8), k, iterations=reach)
-                & cv2.erode((half(usable.astype(np.float32)) > 0.99).astype(np.uint8), k)).astype(bool)
+        edge = dict(borderType=cv2.BORDER_CONSTANT, borderValue=0)   # the region's edge is an outline too
+        mask = (cv2.erode(surf.astype(np.uint8), k, iterations=reach, **edge)
+                & cv2.erode((half(usable.astype(np.float32)) > 0.99).astype(np.uint8), k, **edge)).astype(bool)
         luma = lambda x: half((x[..., 0] + x[..., 1] + x[..., 2]).astype(np.float32))   # 3 x luma: a ratio
         seen_luma, sharp_luma = luma(frame), luma(expected)
         # where the marker moves nearly as one (a pan), one tile is as good as many
@@ -190,4 +192,4 @@ def marker_motion(prev: TrackState | None, state: TrackState, marker_hw: tuple[i
         return None
     c = np.array([[marker_hw[1] / 2 - 0.5, marker_hw[0] / 2 - 0.5]])
     d = apply_homography(state.homography, c)[0] - apply_homography(prev.homography, c)[0]
-    return Motion((float(d[0]), float(d[1])), prev.homography) if np.isfinite(d).all() else None
+    return Motion((float(d[0]), float(d[1])), prev.homography, state.homography) if np.isfinite(d).all() else None

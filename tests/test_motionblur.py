@@ -83,7 +83,7 @@ def test_a_turning_marker_is_read_along_each_part_s_own_motion():
     p[~on] = np.nan
     c = np.array([w / 2 - 0.5, h / 2 - 0.5])
     motion = Motion(tuple(cv2.perspectiveTransform(c.reshape(1, 1, 2), now)[0, 0]
-                          - cv2.perspectiveTransform(c.reshape(1, 1, 2), turn(0.0))[0, 0]), turn(0.0))
+                          - cv2.perspectiveTransform(c.reshape(1, 1, 2), turn(0.0))[0, 0]), turn(0.0), now)
     shutter = Shutter()
     shutter.length(frame.astype(np.float32), expected, on, on, motion, p)
     assert shutter.share == pytest.approx(1.0, abs=0.2)
