@@ -113,3 +113,28 @@ def test_a_hand_held_camera_s_shake_is_kept_not_smoothed_away():
     err = [np.abs(marker_corners(s.homography, 150, 200) - marker_corners(H, 150, 200)).max()
            for s, H in zip(out, poses)]
     assert max(err) < 1.0 and np.median(err) < 0.2, np.round(err, 2)
+
+
+def test_checked_against_the_frames_noise_is_still_smoothed():
+    """The frames show the marker where it truly is and the measurements scatter around that
+    by half a pixel: the check finds the smoothed placement at least as good and keeps it."""
+    from nm_core.synth.posters import make_poster
+
+    rng = np.random.default_rng(1)
+    marker = make_poster(np.random.default_rng(8), *HW)
+    truth = [pose(t) for t in range(30)]
+    frames = [cv2.warpPerspective(marker, np.array([[1, 0, -60], [0, 1, -60], [0, 0, 1.0]]) @ H, (360, 380),
+                                  flags=cv2.INTER_LINEAR) for H in truth]
+    shift = np.array([[1, 0, -60], [0, 1, -60], [0, 0, 1.0]])
+    truth = [shift @ H for H in truth]
+    src = marker_corners(np.eye(3), *HW).astype(np.float32)
+    noisy = [state(i, cv2.getPerspectiveTransform(src, (marker_corners(H, *HW) + rng.normal(0, 0.5, (4, 2)))
+                                                  .astype(np.float32))) for i, H in enumerate(truth)]
+    sm = Smoother(HW, 3, 2, marker)
+    out = []
+    for s, f in zip(noisy, frames):
+        out += [x for _, x in sm.push(None, s, f)]
+    out += [x for _, x in sm.flush()]
+    raw_rmse, raw_jit = errors(noisy, truth)
+    rmse, jit = errors(out, truth)
+    assert rmse < 0.75 * raw_rmse and jit < 0.5 * raw_jit, (rmse, raw_rmse, jit, raw_jit)
