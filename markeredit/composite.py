@@ -201,6 +201,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     if marker is not None and (relight or occlusion is not None or motion is not None or grain):
         seen = sample_replicate(prefilter(marker, scale), p)   # uint8: the tone curve is a lookup
         seen[~on] = 0
+        # the light is read under the layer: elsewhere on the surface a hand that is not
+        # plainly unlike the print would bias the smooth gain the edit takes
         covered = (a > 0.99) & on
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
@@ -213,7 +215,10 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
-                L = (shutter or Shutter()).length(roi, expected, covered, clean, motion, p)
+                # the shutter is the camera's, read wherever the surface shows (under a small
+                # edit alone, too few pixels to say anything)
+                surface = shows > 0.99
+                L = (shutter or Shutter()).length(roi, expected, surface, surface & ~rough, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 sharp = expected
                 if occlusion is not None:

@@ -12,7 +12,9 @@ from nm_core.synth.photometric import motion_blur
 from .occlusion import CLEARLY_BETTER, channel_max
 from .tracker import TrackState
 
-SHARES = np.linspace(0.0, 1.0, 5)   # shares of the frame interval the shutter may stay open
+# shares of the frame interval the shutter may stay open; 1/8 as well, as a short shutter (a
+# bright day) read between 0 and 1/4 falls to none
+SHARES = np.array([0.0, 0.125, 0.25, 0.5, 0.75, 1.0])
 MEMORY = 0.9         # per reading, the weight the earlier readings keep
 MIN_LENGTH = 1.5     # frame pixels: a shorter blur is none
 MIN_PIXELS = 50      # pixels (of the half-size copy) a tile needs to say anything about the blur
@@ -86,19 +88,22 @@ class Shutter:
         i = int(np.argmin(c))
         if c[0] - c[i] < CLEARLY:
             return 0.0
-        s = float(SHARES[i])
-        if 0 < i < len(c) - 1:
-            curv = c[i - 1] - 2 * c[i] + c[i + 1]
-            if curv > 0:
-                s += 0.5 * (c[i - 1] - c[i + 1]) / curv * float(SHARES[1] - SHARES[0])
-        return s
+        if not 0 < i < len(c) - 1:
+            return float(SHARES[i])
+        # the lowest point of the parabola through the best share and its neighbours: its
+        # slope, linear, is ``left`` midway between x0 and x1 and ``right`` midway between x1 and x2
+        (x0, x1, x2), (c0, c1, c2) = SHARES[i - 1:i + 2], c[i - 1:i + 2]
+        left, right = (c1 - c0) / (x1 - x0), (c2 - c1) / (x2 - x1)
+        if right <= left:
+            return float(x1)
+        return float(np.clip((x0 + x1) / 2 - left * (x2 - x0) / 2 / (right - left), x0, x2))
 
     def length(self, frame: np.ndarray, expected: np.ndarray, surface: np.ndarray, usable: np.ndarray,
                motion: Motion, p: np.ndarray | None = None) -> float:
         """The motion blur (frame pixels, along ``motion.shift``) of this frame: ``frame``
         ``(h, w, 3)`` is read against the sharp ``expected`` marker there on the ``usable``
-        pixels (not plainly covered) of ``surface`` ``(h, w)`` bool (where the layer covers the
-        marker fully), and pooled with the frames before. p: the marker coordinates ``(h, w,
+        pixels (not plainly covered) of ``surface`` ``(h, w)`` bool (where the marker's surface
+        shows fully), and pooled with the frames before. p: the marker coordinates ``(h, w,
         2)`` of the region's pixels (each part's own motion follows from them, see
         ``Motion.field``; None: every part moved by ``motion.shift``)."""
         if self.frames < WARM or self.frames % EVERY == 0:
@@ -129,6 +134,8 @@ class Shutter:
         edge = dict(borderType=cv2.BORDER_CONSTANT, borderValue=0)   # the region's edge is an outline too
         mask = (cv2.erode(surf.astype(np.uint8), k, iterations=reach, **edge)
                 & cv2.erode((half(usable.astype(np.float32)) > 0.99).astype(np.uint8), k, **edge)).astype(bool)
+        if not mask.any():    # all of it near the outline or covered: nothing to read
+            return
         luma = lambda x: half((x[..., 0] + x[..., 1] + x[..., 2]).astype(np.float32))   # 3 x luma: a ratio
         seen_luma, sharp_luma = luma(frame), luma(expected)
         # where the marker moves nearly as one (a pan), one tile is as good as many

@@ -90,3 +90,53 @@ def test_a_turning_marker_is_read_along_each_part_s_own_motion():
     alike = Shutter()       # read as if every part moved as the centre did: nothing to see
     alike.length(frame.astype(np.float32), expected, on, on, motion)
     assert alike.share < 0.5
+
+
+@pytest.mark.parametrize("share", [0.125, 0.5])
+def test_a_short_shutter_is_read_too(share):
+    """A bright day's short shutter blurs a fast print by an eighth of its motion, a few
+    pixels: that is read as such, not as none (nor as half), and a half-open one as half."""
+    rng = np.random.default_rng(2)
+    marker = _marker(4)
+    everywhere = np.ones(marker.shape[:2], bool)
+    shutter = Shutter()
+    for t in range(9):
+        speed, angle = rng.uniform(28, 40), rng.uniform(-np.pi, np.pi)
+        frame = motion_blur(marker, share * speed, angle) + rng.normal(0, 3, marker.shape).astype(np.float32)
+        shutter.length(frame, marker, everywhere, everywhere, Motion((speed * np.cos(angle), speed * np.sin(angle))))
+    assert shutter.share == pytest.approx(share, abs=0.05)
+
+
+def test_a_small_edit_gets_the_blur_its_surface_shows():
+    """propagate: a small box drawn on a print that moves 16 px a frame, filmed with the
+    shutter open 3/4 of the frame interval, is blurred as the print is. The shutter is read on
+    the whole surface where it shows: under the box alone there is too little to read."""
+    from markeredit.composite import Layer, composite
+    from markeredit.motionblur import marker_motion
+    from markeredit.tracker import TrackState
+
+    marker = make_poster(np.random.default_rng(11), 160, 200)
+    box = np.zeros(marker.shape[:2], np.float32)
+    box[70:90, 90:110] = 1.0
+    edited = np.where(box[..., None] > 0, np.uint8([230, 20, 20]), marker)
+    layer = Layer(edited, box)
+
+    def film(picture, x):
+        Hm = np.array([[1.0, 0, x], [0, 1.0, 60], [0, 0, 1]])
+        f = np.full((300, 480, 3), 128, np.uint8)
+        cover = cv2.warpPerspective(np.ones(marker.shape[:2], np.uint8), Hm, (480, 300)) > 0
+        f[cover] = cv2.warpPerspective(picture, Hm, (480, 300))[cover]
+        return Hm, np.clip(motion_blur(f.astype(np.float32), 12.0, 0.0) + 0.5, 0, 255).astype(np.uint8)
+
+    shutter, last = Shutter(), None
+    for t in range(8):
+        Hm, frame = film(marker, 40 + 16 * t)
+        state = TrackState.placed(t, Hm)
+        out = composite(frame, layer, state, planar=True, marker=marker,
+                        motion=marker_motion(last, state, marker.shape[:2]), shutter=shutter).frame
+        last = state
+    _, twin = film(edited, 40 + 16 * 7)                      # the box as the camera would have filmed it
+    near = cv2.dilate(cv2.warpPerspective(box, Hm, (480, 300)), np.ones((1, 25), np.uint8)) > 0
+    err = np.abs(out.astype(np.float32) - twin)[near].mean()
+    sharp = composite(frame, layer, state, planar=True, marker=marker).frame   # no blur
+    assert err < 0.5 * np.abs(sharp.astype(np.float32) - twin)[near].mean(), err
