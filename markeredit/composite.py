@@ -146,6 +146,15 @@ class Composited:
 CHECKED_BLUR = 1.5
 
 
+def _light(roi: np.ndarray, seen: np.ndarray, covered: np.ndarray, sigma: float) -> tuple[Light, np.ndarray]:
+    """The light on the marker ``seen`` ``(h, w, 3)`` in ``roi``, and the ``covered`` pixels
+    ``(h, w)`` that are not plainly something else: the gain alone finds what plainly is not
+    the marker; the light, tone curve and all, is then measured on the rest."""
+    light = estimate_light(roi, seen, covered, sigma, curve=False)
+    clean = covered & ~(channel_max(np.abs(roi - light(seen))) > PLAINLY_NOT_MARKER)
+    return estimate_light(roi, seen, clean if clean.any() else covered, sigma), clean
+
+
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
               occlusion: OcclusionMatte | None = None, motion: Motion | None = None,
@@ -206,19 +215,20 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         covered = (a > 0.99) & on
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
-            # The gain alone finds what is plainly not the marker; the light, tone curve and
-            # all, is then measured on the rest (and the matte against it).
-            light = estimate_light(roi, seen, covered, sigma, curve=False)
-            rough = channel_max(np.abs(roi - light(seen))) > PLAINLY_NOT_MARKER
-            clean = covered & ~rough
-            light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
+            light, clean = _light(roi, seen, covered, sigma)   # the matte is measured against it
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
-                # the shutter is the camera's, read wherever the surface shows (under a small
-                # edit alone, too few pixels to say anything)
-                surface = shows > 0.99
-                L = (shutter or Shutter()).length(roi, expected, surface, surface & ~rough, motion, p)
+                shutter = shutter or Shutter()
+                surface, view, usable = shows > 0.99, expected, clean
+                if shutter.due and (surface & ~covered).any():
+                    # The layer covers part of the surface (an edit): the shutter is the
+                    # camera's, read on all of it (under a small edit, too few pixels say
+                    # anything) against the light measured there (the layer's, extrapolated
+                    # beyond it, misread a steady print as blurred by its whole motion).
+                    lit, usable = _light(roi, seen, surface, sigma)
+                    view = lit(seen)
+                L = shutter.length(roi, view, surface, usable, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 sharp = expected
                 if occlusion is not None:

@@ -98,6 +98,11 @@ class Shutter:
             return float(x1)
         return float(np.clip((x0 + x1) / 2 - left * (x2 - x0) / 2 / (right - left), x0, x2))
 
+    @property
+    def due(self) -> bool:
+        """Whether the next ``length`` reads its frame (else it only applies what was read)."""
+        return self.frames < WARM or self.frames % EVERY == 0
+
     def length(self, frame: np.ndarray, expected: np.ndarray, surface: np.ndarray, usable: np.ndarray,
                motion: Motion, p: np.ndarray | None = None) -> float:
         """The motion blur (frame pixels, along ``motion.shift``) of this frame: ``frame``
@@ -106,7 +111,7 @@ class Shutter:
         shows fully), and pooled with the frames before. p: the marker coordinates ``(h, w,
         2)`` of the region's pixels (each part's own motion follows from them, see
         ``Motion.field``; None: every part moved by ``motion.shift``)."""
-        if self.frames < WARM or self.frames % EVERY == 0:
+        if self.due:
             self._observe(frame, expected, surface, usable, motion, p)
         self.frames += 1
         L = self.share * float(np.hypot(*motion.shift))
