@@ -146,13 +146,9 @@ class Composited:
 CHECKED_BLUR = 1.5
 
 
-def _light(roi: np.ndarray, seen: np.ndarray, covered: np.ndarray, sigma: float) -> tuple[Light, np.ndarray]:
-    """The light on the marker ``seen`` ``(h, w, 3)`` in ``roi``, and the ``covered`` pixels
-    ``(h, w)`` that are not plainly something else: the gain alone finds what plainly is not
-    the marker; the light, tone curve and all, is then measured on the rest."""
-    light = estimate_light(roi, seen, covered, sigma, curve=False)
-    clean = covered & ~(channel_max(np.abs(roi - light(seen))) > PLAINLY_NOT_MARKER)
-    return estimate_light(roi, seen, clean if clean.any() else covered, sigma), clean
+def _unlike(roi: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """``(h, w)`` bool: the pixels of ``roi`` plainly not the marker as ``view`` shows it."""
+    return channel_max(np.abs(roi - view)) > PLAINLY_NOT_MARKER
 
 
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
@@ -215,7 +211,10 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
         covered = (a > 0.99) & on
         if covered.any():
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
-            light, clean = _light(roi, seen, covered, sigma)   # the matte is measured against it
+            # The gain alone finds what is plainly not the marker; the light, tone curve and
+            # all, is then measured on the rest (and the matte against it).
+            clean = covered & ~_unlike(roi, estimate_light(roi, seen, covered, sigma, curve=False)(seen))
+            light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
@@ -224,10 +223,11 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                 if shutter.due and (surface & ~covered).any():
                     # The layer covers part of the surface (an edit): the shutter is the
                     # camera's, read on all of it (under a small edit, too few pixels say
-                    # anything) against the light measured there (the layer's, extrapolated
-                    # beyond it, misread a steady print as blurred by its whole motion).
-                    lit, usable = _light(roi, seen, surface, sigma)
-                    view = lit(seen)
+                    # anything) against the gain measured there (the layer's light,
+                    # extrapolated beyond it, misread a steady print as blurred by its whole
+                    # motion; a ratio of gradient energies needs no tone curve).
+                    view = estimate_light(roi, seen, surface, sigma, curve=False)(seen)
+                    usable = surface & ~_unlike(roi, view)
                 L = shutter.length(roi, view, surface, usable, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 sharp = expected
