@@ -51,6 +51,8 @@ def fit_ad(ad: np.ndarray, hm: int, wm: int, fit: str = "stretch") -> Layer:
     A = np.array([[s, 0, (wm - wa * s) / 2 + 0.5 * s - 0.5], [0, s, (hm - ha * s) / 2 + 0.5 * s - 0.5]])
     src = ad if s >= 1 else cv2.GaussianBlur(ad, (0, 0), 0.5 * np.sqrt(1 / s ** 2 - 1))
     rgb = cv2.warpAffine(src, A, (wm, hm), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if fit == "cover":   # the ad fills the marker: no edge of it falls inside, however it rounds
+        return Layer(rgb, np.ones((hm, wm), np.float32))
     alpha = cv2.warpAffine(np.ones((ha, wa), np.float32), A, (wm, hm), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return Layer(rgb, alpha)
@@ -221,11 +223,12 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                 shutter = shutter or Shutter()
                 surface, view, usable = shows > 0.99, expected, clean
                 if shutter.due and (surface & ~covered).any():
-                    # The layer covers part of the surface (an edit): the shutter is the
-                    # camera's, read on all of it (under a small edit, too few pixels say
-                    # anything) against the gain measured there (the layer's light,
+                    # The layer covers part of the surface (an edit, an ad's bars): the
+                    # shutter is the camera's, read on all of it (under a small edit, too few
+                    # pixels say anything) against the gain measured there (the layer's light,
                     # extrapolated beyond it, misread a steady print as blurred by its whole
-                    # motion; a ratio of gradient energies needs no tone curve).
+                    # motion). A ratio of gradient energies barely needs the tone curve: with
+                    # it, a gamma between print and frame is read no better.
                     view = estimate_light(roi, seen, surface, sigma, curve=False)(seen)
                     usable = surface & ~_unlike(roi, view)
                 L = shutter.length(roi, view, surface, usable, motion, p)

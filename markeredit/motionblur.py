@@ -176,8 +176,8 @@ def fitted_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
                   shift: tuple[float, float]) -> float:
     """The blur (frame pixels) along ``shift`` (the marker's displacement since the last
     frame) whose blur of the sharp ``expected`` marker ``(h, w, 3)`` brings it closest to
-    ``frame``'s values on the ``usable`` pixels: 0, 1/4, ... 1 of the displacement, 0 unless a
-    longer blur fits clearly better. What the occlusion matte must forgive: it also takes a
+    ``frame``'s values on the ``usable`` pixels: each share in ``SHARES`` of the
+    displacement, 0 unless a longer blur fits clearly better. What the occlusion matte must forgive: it also takes a
     soft frame or a pixel's misregistration for blur, which is right for judging cover (when
     unsure, the edit shows) and wrong for the insert (see ``Shutter``)."""
     speed = float(np.hypot(*shift))

@@ -191,3 +191,14 @@ def test_the_clear_frame_shortcut_gives_the_full_matte_s_answer():
         np.testing.assert_array_equal(a, b)
     assert got[2][1][60:115, 5:55].mean() > 0.9 and got[3][1][60:115, 5:55].mean() > 0.5
     assert got[0][1].max() == 0 and got[4][1].max() == 0
+
+
+def test_an_ad_fitted_to_cover_covers_the_whole_marker():
+    """--fit cover: whatever the ad's shape, every marker pixel is the ad's, fully opaque
+    (none of its edge pixels half the marker's), and --fit contain leaves the bars to the marker."""
+    from markeredit.composite import fit_ad
+
+    ad = np.random.default_rng(0).integers(0, 255, (173, 241, 3), dtype=np.uint8)
+    assert fit_ad(ad, 200, 160, "cover").alpha.min() == 1.0      # enlarged: its edge rows fall between pixels
+    contain = fit_ad(ad, 200, 200, "contain").alpha
+    assert contain[100, 100] == 1.0 and contain[5, 100] == 0.0

@@ -107,10 +107,13 @@ def test_a_short_shutter_is_read_too(share):
     assert shutter.share == pytest.approx(share, abs=0.05)
 
 
-def test_a_small_edit_gets_the_blur_its_surface_shows():
-    """propagate: a small box drawn on a print that moves 16 px a frame, filmed with the
-    shutter open 3/4 of the frame interval, is blurred as the print is. The shutter is read on
-    the whole surface where it shows: under the box alone there is too little to read."""
+@pytest.mark.parametrize("share, gamma", [(0.75, 1.0), (0.0, 1.0), (0.0, 2.2)])
+def test_a_small_edit_gets_the_blur_its_surface_shows(share, gamma):
+    """propagate: a small box drawn on a print that moves 16 px a frame is blurred as the
+    print is, the shutter open 3/4 of the frame interval, and stays sharp where the shutter is
+    short, also where the frame shows the print through a gamma. The shutter is read on the whole surface where it
+    shows, under its own light: under the box alone there is too little to read, and the
+    box's light, extrapolated over the print, read a sharp print as blurred by all its motion."""
     from markeredit.composite import Layer, composite
     from markeredit.motionblur import marker_motion
     from markeredit.tracker import TrackState
@@ -126,7 +129,9 @@ def test_a_small_edit_gets_the_blur_its_surface_shows():
         f = np.full((300, 480, 3), 128, np.uint8)
         cover = cv2.warpPerspective(np.ones(marker.shape[:2], np.uint8), Hm, (480, 300)) > 0
         f[cover] = cv2.warpPerspective(picture, Hm, (480, 300))[cover]
-        return Hm, np.clip(motion_blur(f.astype(np.float32), 12.0, 0.0) + 0.5, 0, 255).astype(np.uint8)
+        f = motion_blur(f.astype(np.float32), 16 * share, 0.0) if share else f.astype(np.float32)
+        side = np.linspace(0.5, 1.1, f.shape[1], dtype=np.float32)[None, :, None]   # light from one side
+        return Hm, np.clip(side * 255 * (f / 255) ** gamma + 0.5, 0, 255).astype(np.uint8)
 
     shutter, last = Shutter(), None
     for t in range(8):
@@ -135,8 +140,35 @@ def test_a_small_edit_gets_the_blur_its_surface_shows():
         out = composite(frame, layer, state, planar=True, marker=marker,
                         motion=marker_motion(last, state, marker.shape[:2]), shutter=shutter).frame
         last = state
-    _, twin = film(edited, 40 + 16 * 7)                      # the box as the camera would have filmed it
-    near = cv2.dilate(cv2.warpPerspective(box, Hm, (480, 300)), np.ones((1, 25), np.uint8)) > 0
-    err = np.abs(out.astype(np.float32) - twin)[near].mean()
-    sharp = composite(frame, layer, state, planar=True, marker=marker).frame   # no blur
-    assert err < 0.5 * np.abs(sharp.astype(np.float32) - twin)[near].mean(), err
+    assert shutter.share == pytest.approx(share, abs=0.1)
+    if share:
+        _, twin = film(edited, 40 + 16 * 7)                  # the box as the camera would have filmed it
+        near = cv2.dilate(cv2.warpPerspective(box, Hm, (480, 300)), np.ones((1, 25), np.uint8)) > 0
+        err = np.abs(out.astype(np.float32) - twin)[near].mean()
+        sharp = composite(frame, layer, state, planar=True, marker=marker).frame   # no blur
+        assert err < 0.5 * np.abs(sharp.astype(np.float32) - twin)[near].mean(), err
+
+
+@pytest.mark.parametrize("true", [0.2, 0.3, 0.6])
+def test_the_share_is_refined_between_the_uneven_steps(true):
+    """Readings that fit best between two steps of the shares give the share in between."""
+    from markeredit.motionblur import SHARES
+
+    shutter = Shutter()
+    shutter.cost, shutter.weight = (SHARES - true) ** 2, 1.0
+    assert shutter.share == pytest.approx(true, abs=1e-6)
+
+
+def test_a_surface_all_outline_reads_nothing_quietly():
+    """A sliver of surface, all of it within a blur's reach of its outline: nothing to read,
+    and nothing to warn about."""
+    import warnings
+
+    marker = _marker()
+    sliver = np.zeros(marker.shape[:2], bool)
+    sliver[:, 70:76] = True
+    shutter = Shutter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert shutter.length(motion_blur(marker, 12.0, 0.0), marker, sliver, sliver, Motion((16.0, 0.0))) == 0.0
+    assert shutter.weight == 0.0
