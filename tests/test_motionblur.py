@@ -109,11 +109,12 @@ def test_a_short_shutter_is_read_too(share):
 
 @pytest.mark.parametrize("share, gamma", [(0.75, 1.0), (0.0, 1.0), (0.0, 2.2)])
 def test_a_small_edit_gets_the_blur_its_surface_shows(share, gamma):
-    """propagate: a small box drawn on a print that moves 16 px a frame is blurred as the
-    print is, the shutter open 3/4 of the frame interval, and stays sharp where the shutter is
-    short, also where the frame shows the print through a gamma. The shutter is read on the whole surface where it
-    shows, under its own light: under the box alone there is too little to read, and the
-    box's light, extrapolated over the print, read a sharp print as blurred by all its motion."""
+    """propagate: a small box drawn on a print that moves 16 px a frame, lit from one side,
+    is blurred as the print is when the shutter is open 3/4 of the frame interval, and stays
+    sharp when it is short, also where the frame shows the print through a gamma. The shutter
+    is read on the whole surface where it shows, against the light measured there: under the
+    box alone there is too little to read, and the box's light, extrapolated over the print,
+    read no blur at all."""
     from markeredit.composite import Layer, composite
     from markeredit.motionblur import marker_motion
     from markeredit.tracker import TrackState
