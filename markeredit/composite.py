@@ -148,9 +148,11 @@ class Composited:
 CHECKED_BLUR = 1.5
 
 
-def _unlike(roi: np.ndarray, view: np.ndarray) -> np.ndarray:
-    """``(h, w)`` bool: the pixels of ``roi`` plainly not the marker as ``view`` shows it."""
-    return channel_max(np.abs(roi - view)) > PLAINLY_NOT_MARKER
+def _under_gain(roi: np.ndarray, seen: np.ndarray, mask: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The marker ``seen`` ``(h, w, 3)`` under the gain alone measured on the ``mask`` pixels
+    ``(h, w)`` of ``roi``, and those of them that are not plainly something else."""
+    view = estimate_light(roi, seen, mask, sigma, curve=False)(seen)
+    return view, mask & ~(channel_max(np.abs(roi - view)) > PLAINLY_NOT_MARKER)
 
 
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
@@ -215,7 +217,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             sigma = max(3.0, 0.04 * float(np.hypot(*covered.shape)))
             # The gain alone finds what is plainly not the marker; the light, tone curve and
             # all, is then measured on the rest (and the matte against it).
-            clean = covered & ~_unlike(roi, estimate_light(roi, seen, covered, sigma, curve=False)(seen))
+            _, clean = _under_gain(roi, seen, covered, sigma)
             light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
@@ -229,8 +231,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     # extrapolated beyond it, misread a steady print as blurred by its whole
                     # motion). A ratio of gradient energies barely needs the tone curve: with
                     # it, a gamma between print and frame is read no better.
-                    view = estimate_light(roi, seen, surface, sigma, curve=False)(seen)
-                    usable = surface & ~_unlike(roi, view)
+                    view, usable = _under_gain(roi, seen, surface, sigma)
                 L = shutter.length(roi, view, surface, usable, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 sharp = expected

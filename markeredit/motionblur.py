@@ -155,7 +155,7 @@ class Shutter:
                     continue
                 dx, dy = moved[ty:ty + tile, tx:tx + tile][m].mean(0)
                 speed, angle = float(np.hypot(dx, dy)), float(np.arctan2(dy, dx))
-                if not np.isfinite(speed) or speed * SHARES[-1] < MIN_LENGTH / 2:
+                if speed * SHARES[-1] < MIN_LENGTH / 2:
                     continue
                 pad = int(np.ceil(speed / 2)) + 2
                 y0, x0 = max(ty - pad, 0), max(tx - pad, 0)
@@ -177,9 +177,9 @@ def fitted_length(frame: np.ndarray, expected: np.ndarray, usable: np.ndarray,
     """The blur (frame pixels) along ``shift`` (the marker's displacement since the last
     frame) whose blur of the sharp ``expected`` marker ``(h, w, 3)`` brings it closest to
     ``frame``'s values on the ``usable`` pixels: each share in ``SHARES`` of the
-    displacement, 0 unless a longer blur fits clearly better. What the occlusion matte must forgive: it also takes a
-    soft frame or a pixel's misregistration for blur, which is right for judging cover (when
-    unsure, the edit shows) and wrong for the insert (see ``Shutter``)."""
+    displacement, 0 unless a longer blur fits clearly better. What the occlusion matte must
+    forgive: it also takes a soft frame or a pixel's misregistration for blur, which is right
+    for judging cover (when unsure, the edit shows) and wrong for the insert (see ``Shutter``)."""
     speed = float(np.hypot(*shift))
     angle = float(np.arctan2(shift[1], shift[0]))
     inner = cv2.erode(usable.astype(np.uint8), np.ones((3, 3), np.uint8),
