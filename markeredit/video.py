@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import re
 import subprocess
@@ -51,16 +52,27 @@ def _streams(path: str) -> tuple[bool, bool, bool]:
 
 
 def probe(path: str | os.PathLike) -> VideoInfo:
-    """Size, frame rate and frame count of a video; raises VideoError for a bad file."""
-    import imageio_ffmpeg
+    """Size, frame rate and frame count of a video; raises VideoError for a bad file.
 
+    Remembered for a file unchanged since (same inode, size and modification time): a command
+    asks several times, and each asking runs ffmpeg three times."""
     p = Path(path)
     if not p.exists():
         raise VideoError(f"{p}: no such file")
     if p.is_dir():
         raise VideoError(f"{p}: is a folder, not a video")
-    if p.stat().st_size == 0:
+    st = p.stat()
+    if st.st_size == 0:
         raise VideoError(f"{p}: file is empty")
+    return _probe(str(p), os.path.abspath(p), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=16)
+def _probe(name: str, *unchanged) -> VideoInfo:
+    """``probe`` of the existing, non-empty file ``name``; ``unchanged`` keys the cache only."""
+    import imageio_ffmpeg
+
+    p = Path(name)
     video, audio, container = _streams(str(p))
     if not video and container and not audio:
         raise VideoError(f"{p}: video has no frames (the file holds no stream)")

@@ -83,6 +83,24 @@ def test_variable_frame_rate_keeps_every_frame(clip, tmp_path):  # noqa: F811
     assert n >= 10 and probe(tmp_path / "o.mp4").frames == n
 
 
+def test_a_video_replaced_in_place_is_probed_afresh(clip, tmp_path):  # noqa: F811
+    """probe remembers a file's answer; a file rewritten at the same path (shorter, in place,
+    or swapped in by a rename) is read again, not answered from memory."""
+    import os
+
+    from markeredit.video import probe
+
+    v = tmp_path / "v.mp4"
+    _ffmpeg("-i", clip / "clip.mp4", "-c", "copy", v)
+    assert probe(v).frames == 12 and probe(str(v)).frames == 12
+    _ffmpeg("-i", clip / "clip.mp4", "-c", "copy", "-frames:v", "7", tmp_path / "short.mp4")
+    os.replace(tmp_path / "short.mp4", v)
+    assert probe(v).frames == 7
+    with open(v, "r+b") as f:      # the same inode, rewritten: longer again
+        f.write((clip / "clip.mp4").read_bytes())
+    assert probe(v).frames == 12
+
+
 @pytest.mark.parametrize("size", [(321, 241), (64, 1)])
 def test_odd_and_one_pixel_tall_videos_keep_their_size(clip, tmp_path, size):  # noqa: F811
     from markeredit.video import probe
