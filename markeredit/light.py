@@ -33,15 +33,15 @@ TONE_BINS = 16
 
 
 def _bin_medians(values: np.ndarray, bounds: np.ndarray, use: np.ndarray) -> np.ndarray:
-    """Medians of the runs ``values[bounds[i]:bounds[i + 1]]`` for ``i`` in ``use``, each run
-    sorted (as ``np.median`` of each run)."""
-    lo, hi = bounds[use], bounds[use + 1]
-    return 0.5 * (values[(lo + hi - 1) // 2].astype(np.float64) + values[(lo + hi) // 2])
-
-
-# A frame value over the gain stays below this (255 / the gain's floor of 1e-3): a bin's
-# index times it plus the value sorts by bin, then by value, in one sort.
-_BIN_KEY = 2.0 ** 20
+    """Medians of the runs ``values[bounds[i]:bounds[i + 1]]`` for ``i`` in ``use`` (each run
+    in any order), as float64: the mean of the two middle values of an even run."""
+    out = np.empty(len(use))
+    for j, i in enumerate(use):
+        run = values[bounds[i]:bounds[i + 1]]
+        k = ((len(run) - 1) // 2, len(run) // 2)
+        mid = np.partition(run, k)
+        out[j] = 0.5 * (float(mid[k[0]]) + float(mid[k[1]]))
+    return out
 
 
 def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
@@ -59,11 +59,11 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
         n = np.bincount(b, minlength=TONE_BINS)
         bounds = np.concatenate([[0], np.cumsum(n)])
         use = np.flatnonzero(n >= max(20, m.size // 2000))
-        # both sorted bin by bin (the bins are ranges of m, so sorting m sorts them too):
-        # each bin's median is then its middle element(s)
-        x = _bin_medians(np.sort(m), bounds, use)
-        keyed = np.sort(b * _BIN_KEY + np.clip(f, 0, _BIN_KEY - 1))
-        y = _bin_medians(keyed, bounds, use) - use * _BIN_KEY
+        # both grouped bin by bin, by ordering m (the bins are ranges of it): a stable order
+        # of 8-bit values is a radix sort, a full sort of f's floats costs ten times more
+        order = np.argsort(m, kind="stable")
+        x = _bin_medians(m[order], bounds, use)
+        y = _bin_medians(f[order], bounds, use)
         good = (x >= 8) & (y >= 1)
         gamma = 1.0
         if good.sum() >= 3 and np.ptp(np.log(x[good])) > 0.5:
