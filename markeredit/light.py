@@ -115,15 +115,18 @@ def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.nd
     (its median error on the marker's flat pixels below ``margin`` times the gain's alone);
     True or False imposes it.
 
-    A smooth light (``sigma`` of ``REDUCED_FROM`` or more) is measured on a half-size copy of
-    the pictures and its gain enlarged back: it varies over ``sigma`` pixels, and a quarter of
-    the pixels say as much about it."""
-    if sigma >= REDUCED_FROM and min(covered.shape) >= 32:
+    Where the light is smooth (``sigma`` of ``REDUCED_FROM`` or more), the tone curve and the
+    model are chosen on a half-size copy of the pictures: it varies over ``sigma`` pixels, and
+    a quarter of the pixels say as much about it. The gain is then measured at full size under
+    that curve: a half-size pixel that the covered area's edge crosses is neither covered nor
+    not, and leaving those out shifted the gain along the edge."""
+    if curve is not False and sigma >= REDUCED_FROM and min(covered.shape) >= 32:
         h, w = covered.shape
         half = lambda x: cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-        small = _estimate(half(frame_roi), half(marker_roi), half(covered.astype(np.float32)) > 0.99,
-                          sigma / 2, curve, rounds, margin)
-        return Light(cv2.resize(small.gain, (w, h), interpolation=cv2.INTER_LINEAR), small.tone)
+        tone = _estimate(half(frame_roi), half(marker_roi), half(covered.astype(np.float32)) > 0.99,
+                         sigma / 2, curve, rounds, margin).tone
+        return Light(shading(frame_roi, marker_roi if tone is None else apply_tone(marker_roi, tone),
+                             covered, sigma), tone)
     return _estimate(frame_roi, marker_roi, covered, sigma, curve, rounds, margin)
 
 
