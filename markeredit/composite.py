@@ -146,6 +146,7 @@ class Composited:
 # blob of the occluded variant, it cost 0.17 dB over the occluders;
 # `benchmarks/video_benchmark.py --options`).
 CHECKED_BLUR = 1.5
+NEXT_TO = np.ones((3, 3), np.uint8)
 
 
 def _under_gain(roi: np.ndarray, seen: np.ndarray, mask: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -218,7 +219,10 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             # The gain alone finds what is plainly not the marker; the light, tone curve and
             # all, is then measured on the rest (and the matte against it).
             _, clean = _under_gain(roi, seen, covered, sigma)
-            light = estimate_light(roi, seen, clean if clean.any() else covered, sigma)
+            # and not next to what is plainly not the marker: an occluder's soft edge is part
+            # occluder without being plainly so
+            lit = clean & ~cv2.dilate((covered & ~clean).view(np.uint8), NEXT_TO).view(bool)
+            light = estimate_light(roi, seen, lit if lit.any() else covered, sigma)
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
