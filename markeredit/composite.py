@@ -14,7 +14,7 @@ from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, 
                               sample_replicate)
 from nm_core.synth.photometric import motion_blur
 
-from .light import Light, estimate_light
+from .light import REDUCED_FROM, Light, estimate_light
 from .motionblur import MIN_LENGTH, Motion, Shutter, fitted_length
 from .occlusion import Blurs, Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
@@ -219,9 +219,12 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             # The gain alone finds what is plainly not the marker; the light, tone curve and
             # all, is then measured on the rest (and the matte against it).
             _, clean = _under_gain(roi, seen, covered, sigma)
-            # and not next to what is plainly not the marker: an occluder's soft edge is part
-            # occluder without being plainly so
-            lit = clean & ~cv2.dilate((covered & ~clean).view(np.uint8), NEXT_TO).view(bool)
+            lit = clean
+            if sigma >= REDUCED_FROM:
+                # A light this smooth loses nothing to a pixel's margin around what is plainly
+                # not the marker, and an occluder's soft edge is part occluder without being
+                # plainly so. (Under a small edit the margin is much of what there is to read.)
+                lit = clean & ~cv2.dilate((covered & ~clean).view(np.uint8), NEXT_TO).view(bool)
             light = estimate_light(roi, seen, lit if lit.any() else covered, sigma)
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
