@@ -3,10 +3,10 @@
 checked to be the same bytes. The CPU time of each and the cores it kept busy tell a busy
 machine (fewer cores free than it has) from a batch that does not spread.
 
-A single command already runs its stages on every core (`--jobs`), so the shell loop keeps
-most of the cores busy before the batch adds anything. The same loop with each command on one
-core (`insert-ad --jobs 1`) is timed too: it separates what the batch's jobs in parallel
-gain from what one command's pipeline had already gained.
+A single command already runs its stages concurrently (`--jobs`), so the shell loop keeps
+most of the cores busy before the batch adds anything. The same loop with each command's
+stages one after another (`insert-ad --jobs 1`) is timed too: it separates what the batch's
+jobs in parallel gain from what one command's pipeline had already gained.
 
     python benchmarks/batch.py [--clips 6] [--frames 30] [--size 640x480] [--jobs 2] [--out data/batch_bench]
 """
@@ -90,7 +90,7 @@ def main() -> None:
     w, h = (int(v) for v in a.size.split("x"))
     out = Path(a.out)
     shutil.rmtree(out, ignore_errors=True)
-    for d in ("media", "sequential", "one_core", "batch/out"):
+    for d in ("media", "sequential", "stages_in_turn", "batch/out"):
         (out / d).mkdir(parents=True)
     clips = make_clips(out / "media", a.clips, a.frames, w, h)
     media = (out / "media").resolve()
@@ -103,7 +103,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     sequential, sequential_cpu = timed([[*me, *insert(c, (out / "sequential" / f"{c.stem}_ad.mp4").resolve())]
                                         for c in clips])
-    one, one_cpu = timed([[*me, *insert(c, (out / "one_core" / f"{c.stem}_ad.mp4").resolve()), "--jobs", "1"]
+    one, one_cpu = timed([[*me, *insert(c, (out / "stages_in_turn" / f"{c.stem}_ad.mp4").resolve()), "--jobs", "1"]
                           for c in clips])
 
     jobs = out / "batch" / "jobs.csv"
@@ -115,16 +115,16 @@ def main() -> None:
     batch, batch_cpu = timed([[*me, "batch", str(jobs), "--jobs", str(a.jobs), "--quiet"]])
 
     same = all(filecmp.cmp(out / "sequential" / f"{c.stem}_ad.mp4", out / d / f"{c.stem}_ad.mp4", shallow=False)
-               for c in clips for d in ("batch/out", "one_core"))
+               for c in clips for d in ("batch/out", "stages_in_turn"))
     ratio = batch / sequential
     print(f"insert-ad on {a.clips} clips of {a.frames} frames at {w}x{h}, {os.cpu_count()} cores; load average "
           f"{load:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print("| run | wall s | s per clip | CPU s | cores busy |\n|---|---:|---:|---:|---:|")
     for name, wall, cpu in (("sequential (one markeredit process after another)", sequential, sequential_cpu),
-                            ("sequential, each on one core (insert-ad --jobs 1)", one, one_cpu),
+                            ("sequential, stages one after another (insert-ad --jobs 1)", one, one_cpu),
                             (f"markeredit batch --jobs {a.jobs}", batch, batch_cpu)):
         print(f"| {name} | {wall:.1f} | {wall / a.clips:.2f} | {cpu:.1f} | {cpu / wall:.2f} |")
-    print(f"\nbatch / sequential = {ratio:.2f} (target <= {TARGET}); batch / sequential on one core each = "
+    print(f"\nbatch / sequential = {ratio:.2f} (target <= {TARGET}); batch / sequential with --jobs 1 = "
           f"{batch / one:.2f}; outputs identical: {'yes' if same else 'NO'}")
 
 

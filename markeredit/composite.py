@@ -14,7 +14,7 @@ from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, 
                               sample_replicate)
 from nm_core.synth.photometric import motion_blur
 
-from .light import REDUCED_FROM, Light, estimate_light
+from .light import Light, estimate_light
 from .motionblur import MIN_LENGTH, Motion, Shutter, fitted_length
 from .occlusion import Blurs, Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
@@ -146,7 +146,12 @@ class Composited:
 # blob of the occluded variant, it cost 0.17 dB over the occluders;
 # `benchmarks/video_benchmark.py --options`).
 CHECKED_BLUR = 1.5
-NEXT_TO = np.ones((3, 3), np.uint8)
+
+# The light's smoothness (sigma, px) from which a pixel's margin around what is plainly not the
+# marker is left out of it: an occluder's soft edge is part occluder without being plainly so,
+# and a light this smooth loses nothing to the margin (under a small edit it is much of what
+# there is to read; it ate the bend-and-glare test's edit).
+MARGIN_FROM = 12.0
 
 
 def _under_gain(roi: np.ndarray, seen: np.ndarray, mask: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -220,12 +225,10 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             # all, is then measured on the rest (and the matte against it).
             _, clean = _under_gain(roi, seen, covered, sigma)
             lit = clean
-            if sigma >= REDUCED_FROM:
-                # A light this smooth loses nothing to a pixel's margin around what is plainly
-                # not the marker, and an occluder's soft edge is part occluder without being
-                # plainly so. (Under a small edit the margin is much of what there is to read.)
-                lit = clean & ~cv2.dilate((covered & ~clean).view(np.uint8), NEXT_TO).view(bool)
-            light = estimate_light(roi, seen, lit if lit.any() else covered, sigma)
+            if sigma >= MARGIN_FROM:
+                near = cv2.dilate((covered & ~clean).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+                lit = clean & ~near
+            light = estimate_light(roi, seen, next((m for m in (lit, clean) if m.any()), covered), sigma)
             expected = light(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:

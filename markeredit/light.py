@@ -59,9 +59,9 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
         n = np.bincount(b, minlength=TONE_BINS)
         bounds = np.concatenate([[0], np.cumsum(n)])
         use = np.flatnonzero(n >= max(20, m.size // 2000))
-        # both grouped bin by bin, by ordering m (the bins are ranges of it): a stable order
-        # of 8-bit values is a radix sort, a full sort of f's floats costs ten times more
-        order = np.argsort(m, kind="stable")
+        # both grouped bin by bin: a stable order of the 8-bit bin indices is a radix sort
+        # (a full sort of f's floats, as the medians could also be read, costs ten times more)
+        order = np.argsort(b.astype(np.uint8), kind="stable")
         x = _bin_medians(m[order], bounds, use)
         y = _bin_medians(f[order], bounds, use)
         good = (x >= 8) & (y >= 1)
@@ -103,7 +103,7 @@ class Light:
 
 
 SAMPLES = 20_000     # pixels the tone curve and the model choice are read from
-REDUCED_FROM = 12.0  # a light smoother than this (sigma, px) is measured on a half-size copy
+REDUCED_FROM = 12.0  # a light smoother than this (sigma, px) has its curve chosen on a half-size copy
 
 
 def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
@@ -113,7 +113,7 @@ def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.nd
     the gain with a tone curve (alternating the curve given the gain and the gain given the
     curve). With ``curve=None`` the curve is kept only if it explains the frame clearly better
     (its median error on the marker's flat pixels below ``margin`` times the gain's alone);
-    True or False imposes it.
+    True or False imposes it; the gain alone (``curve=False``) is always measured at full size.
 
     Where the light is smooth (``sigma`` of ``REDUCED_FROM`` or more), the tone curve and the
     model are chosen on a half-size copy of the pictures: it varies over ``sigma`` pixels, and

@@ -54,8 +54,9 @@ def _streams(path: str) -> tuple[bool, bool, bool]:
 def probe(path: str | os.PathLike) -> VideoInfo:
     """Size, frame rate and frame count of a video; raises VideoError for a bad file.
 
-    Remembered for a file unchanged since (same inode, size and modification time): a command
-    asks several times, and each asking runs ffmpeg three times."""
+    Remembered for a file unchanged since (same inode, size, modification and status-change
+    times; the last catches a rewrite whose modification time was put back, as ``cp -p`` does):
+    a command asks several times, and each asking runs ffmpeg three times."""
     p = Path(path)
     if not p.exists():
         raise VideoError(f"{p}: no such file")
@@ -64,7 +65,7 @@ def probe(path: str | os.PathLike) -> VideoInfo:
     st = p.stat()
     if st.st_size == 0:
         raise VideoError(f"{p}: file is empty")
-    return _probe(str(p), os.path.abspath(p), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    return _probe(str(p), os.path.abspath(p), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
 @functools.lru_cache(maxsize=16)

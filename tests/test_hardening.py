@@ -88,7 +88,7 @@ def test_a_video_replaced_in_place_is_probed_afresh(clip, tmp_path):  # noqa: F8
     or swapped in by a rename) is read again, not answered from memory."""
     import os
 
-    from markeredit.video import probe
+    from markeredit.video import VideoError, probe
 
     v = tmp_path / "v.mp4"
     _ffmpeg("-i", clip / "clip.mp4", "-c", "copy", v)
@@ -99,6 +99,12 @@ def test_a_video_replaced_in_place_is_probed_afresh(clip, tmp_path):  # noqa: F8
     with open(v, "r+b") as f:      # the same inode, rewritten: longer again
         f.write((clip / "clip.mp4").read_bytes())
     assert probe(v).frames == 12
+    # the same size, the modification time put back (as cp -p does): no longer a video
+    st = v.stat()
+    v.write_bytes(bytes(st.st_size))
+    os.utime(v, ns=(st.st_atime_ns, st.st_mtime_ns))
+    with pytest.raises(VideoError, match="not a readable video"):
+        probe(v)
 
 
 @pytest.mark.parametrize("size", [(321, 241), (64, 1)])

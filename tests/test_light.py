@@ -23,3 +23,20 @@ def test_the_tone_curve_is_the_cameras_even_where_something_covers_the_print(cov
     frame[:, :int(covered_share * 160)] = 250.0
     got = _fitted(tone_curve(frame, marker, np.ones(marker.shape[:2], bool)))
     assert np.abs(got - GAMMAS).max() < (1e-3 if covered_share == 0 else 0.04), got
+
+
+def test_each_bin_takes_the_median_of_its_own_pixels():
+    """The curve's points are the medians of the frame values whose marker level falls in each
+    bin (the runs in any order, odd and even), exactly as np.median gives them."""
+    from markeredit.light import TONE_BINS, _bin_medians
+
+    rng = np.random.default_rng(1)
+    m = rng.integers(0, 256, 5001).astype(np.uint8)
+    f = (rng.random(m.size) * 255).astype(np.float32)
+    b = (m * (TONE_BINS / 256.0)).astype(np.int64)
+    order = np.argsort(b, kind="stable")
+    n = np.bincount(b, minlength=TONE_BINS)
+    bounds, use = np.concatenate([[0], np.cumsum(n)]), np.arange(TONE_BINS)
+    want = [np.median(f[b == i].astype(np.float64)) for i in use]
+    assert {len(f[b == i]) % 2 for i in use} == {0, 1}
+    np.testing.assert_array_equal(_bin_medians(f[order], bounds, use), want)
