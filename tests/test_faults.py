@@ -374,7 +374,9 @@ def test_a_signal_midway_removes_every_temporary_file(long_clip, tmp_path, comma
         args = ["propagate", long_clip / "clip.mp4", "--marker", long_clip / "edit.png", "--keyframe", 60]
     p = subprocess.Popen([sys.executable, "-m", "markeredit", *map(str, args), "-o", str(out / "o.mp4"),
                           "--method", "sift-h", "--quiet"],
-                         stderr=subprocess.PIPE, text=True, env=dict(os.environ, TMPDIR=str(tmp)))
+                         stderr=subprocess.PIPE, text=True, env=dict(os.environ, TMPDIR=str(tmp)),
+                         # a suite run as a background job inherits SIGINT ignored, as shells do
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     watch = tmp if command == "propagate" else out
     while not any(watch.rglob("*")) and time.time() < deadline and p.poll() is None:
