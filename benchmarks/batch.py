@@ -103,7 +103,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     sequential, sequential_cpu = timed([[*me, *insert(c, (out / "sequential" / f"{c.stem}_ad.mp4").resolve())]
                                         for c in clips])
-    one, one_cpu = timed([[*me, *insert(c, (out / "stages_in_turn" / f"{c.stem}_ad.mp4").resolve()), "--jobs", "1"]
+    in_turn, in_turn_cpu = timed([[*me, *insert(c, (out / "stages_in_turn" / f"{c.stem}_ad.mp4").resolve()), "--jobs", "1"]
                           for c in clips])
 
     jobs = out / "batch" / "jobs.csv"
@@ -121,11 +121,11 @@ def main() -> None:
           f"{load:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print("| run | wall s | s per clip | CPU s | cores busy |\n|---|---:|---:|---:|---:|")
     for name, wall, cpu in (("sequential (one markeredit process after another)", sequential, sequential_cpu),
-                            ("sequential, stages one after another (insert-ad --jobs 1)", one, one_cpu),
+                            ("sequential, stages one after another (insert-ad --jobs 1)", in_turn, in_turn_cpu),
                             (f"markeredit batch --jobs {a.jobs}", batch, batch_cpu)):
         print(f"| {name} | {wall:.1f} | {wall / a.clips:.2f} | {cpu:.1f} | {cpu / wall:.2f} |")
     print(f"\nbatch / sequential = {ratio:.2f} (target <= {TARGET}); batch / sequential with --jobs 1 = "
-          f"{batch / one:.2f}; outputs identical: {'yes' if same else 'NO'}")
+          f"{batch / in_turn:.2f}; outputs identical: {'yes' if same else 'NO'}")
 
 
 if __name__ == "__main__":
