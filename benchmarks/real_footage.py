@@ -271,11 +271,15 @@ def trimmed(src: Path, n: int | None, out: Path) -> Path:
     return dst
 
 
-def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: Path, rows: list) -> list[str]:
+def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: Path, rows: list,
+             config: Clip | None = None) -> dict:
+    """Run and measure one clip (its surface ``config``, by default ``clip_config``'s); returns
+    the table's ``lines``, per command its survival ``median``, ``p5``, ``worst`` and ``fps``,
+    and the frames ``lost``."""
     video = trimmed(path, frames, out)
     info = probe(video)
     first = next(iter(read_frames(video))).copy()
-    clip = clip_config(path, first.shape[:2])
+    clip = config or clip_config(path, first.shape[:2])
     x, y, w, h = clip.region
     stem = path.stem
     d = out / stem
@@ -292,6 +296,7 @@ def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: 
     for a, b in clip.crossed:
         crossed[a:b + 1] = True
     lines = []
+    result: dict = {"lost": lost}
     for cmd in ("propagate", "insert-ad"):
         runs = {}
         for occ in ("off", "on"):
@@ -313,6 +318,7 @@ def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: 
         lines.append(f"| {stem} | {cmd} | {med:.3f} | {p5:.3f} | {below:.3f} | {np.nanmin(free):.3f} | "
                      f"{spilled} ({int(spill.max())} px) | {cross_txt} | {flicker(s.luma):.2f} | {lost} | "
                      f"{info.frames / runs['on']:.1f} | |")
+        result[cmd] = {"median": med, "p5": p5, "worst": float(np.nanmin(free)), "fps": info.frames / runs["on"]}
         order = np.argsort(np.nan_to_num(free, nan=2.0))
         picks = sorted(set(order[:4].tolist()) | set(np.argsort(-spill)[:1].tolist() if spilled else [])
                        | set(np.flatnonzero(crossed)[len(np.flatnonzero(crossed)) // 2:][:1].tolist()))
@@ -322,7 +328,7 @@ def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: 
         rows.append([stem, "track", i, "", "", "", int(crossed[i]), f"{v:.4f}"])
     lines.append(f"| {stem} | track | | | | | | | | {lost} | {info.frames / t_track:.1f} | "
                  f"{np.nanmedian(fit):.3f} / {np.nanpercentile(fit, 5):.3f} |")
-    return lines
+    return {**result, "lines": lines}
 
 
 def main() -> None:
@@ -347,7 +353,7 @@ def main() -> None:
     rows: list = []
     lines = []
     for c in clips:
-        lines += run_clip(c, out, a.frames, a.method, ad, rows)
+        lines += run_clip(c, out, a.frames, a.method, ad, rows)["lines"]
     with open(out / "per_frame.csv", "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["clip", "command", "frame", "footprint", "survival", "spill", "crossed", "alignment"])

@@ -161,6 +161,18 @@ def _under_gain(roi: np.ndarray, seen: np.ndarray, mask: np.ndarray, sigma: floa
     return view, mask & ~(channel_max(np.abs(roi - view)) > PLAINLY_NOT_MARKER)
 
 
+def _light(roi: np.ndarray, seen: np.ndarray, covered: np.ndarray, clean: np.ndarray, sigma: float) -> Light:
+    """The light on the ``covered`` pixels ``(h, w)`` of ``roi``, read on those of them that are
+    ``clean`` (not plainly something else) and, where the light is smooth, away from the rim
+    of what is plainly something else (an occluder's soft edge is part occluder without being
+    plainly so); on what there is where that leaves nothing."""
+    lit = clean
+    if sigma >= MARGIN_FROM:
+        near = cv2.dilate((covered & ~clean).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        lit = clean & ~near
+    return estimate_light(roi, seen, next((m for m in (lit, clean) if m.any()), covered), sigma)
+
+
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
               occlusion: OcclusionMatte | None = None, motion: Motion | None = None,
@@ -224,16 +236,19 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             # The gain alone finds what is plainly not the marker; the light, tone curve and
             # all, is then measured on the rest (and the matte against it).
             _, clean = _under_gain(roi, seen, covered, sigma)
-            lit = clean
-            if sigma >= MARGIN_FROM:
-                near = cv2.dilate((covered & ~clean).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-                lit = clean & ~near
-            light = estimate_light(roi, seen, next((m for m in (lit, clean) if m.any()), covered), sigma)
+            light = _light(roi, seen, covered, clean, sigma)
             expected = light(seen)
+            surface = shows > 0.99
+            judged = expected
+            if occlusion is not None and (surface & ~covered).any():
+                # The matte judges the whole surface, and the layer's light, extrapolated
+                # beyond a small edit, tends to none (a dimmed surface read as covered): it is
+                # judged under the light measured on all of it.
+                judged = _light(roi, seen, surface, _under_gain(roi, seen, surface, sigma)[1], sigma)(seen)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
                 shutter = shutter or Shutter()
-                surface, view, usable = shows > 0.99, expected, clean
+                view, usable = expected, clean
                 if shutter.due and (surface & ~covered).any():
                     # The layer covers part of the surface (an edit, an ad's bars): the
                     # shutter is the camera's, read on all of it (under a small edit, too few
@@ -244,7 +259,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     view, usable = _under_gain(roi, seen, surface, sigma)
                 L = shutter.length(roi, view, surface, usable, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
-                sharp = expected
+                sharp = judged
                 if occlusion is not None:
                     # What the matte forgives is the blur that best explains the frame's values,
                     # softness and misregistration included, and half and one and a half of it
@@ -256,7 +271,9 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                         return Blurs(tuple(sharp if n == 0 else motion_blur(sharp, n, angle) for n in sorted(lengths)),
                                      max(F, L) >= CHECKED_BLUR)
                 if L > 0:
-                    expected = motion_blur(expected, L, angle)
+                    blurred = motion_blur(expected, L, angle)
+                    judged = blurred if judged is expected else motion_blur(judged, L, angle)
+                    expected = blurred
                     # premultiplied, so the outline blurs without dark fringes
                     ab = motion_blur(a, L, angle)
                     col = motion_blur(col * a[..., None], L, angle) / np.maximum(ab, 1e-4)[..., None]
@@ -268,7 +285,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                 if judge is not None:   # the map is built only if the matte has something to ask
                     second = lambda: judge.visibility(marker, frame, state.map if state.map is not None
                                                       else homography_map(state.homography, hm, wm))
-                matte = occlusion(roi, expected, np.where((border >= 0)[..., None], p, np.nan),
+                matte = occlusion(roi, judged, np.where((border >= 0)[..., None], p, np.nan),
                                   confidence=conf, blurs=blurs,
                                   judge=second)
             if relight:

@@ -202,3 +202,27 @@ def test_an_ad_fitted_to_cover_covers_the_whole_marker():
     assert fit_ad(ad, 200, 160, "cover").alpha.min() == 1.0      # enlarged: its edge rows fall between pixels
     contain = fit_ad(ad, 200, 200, "contain").alpha
     assert contain[100, 100] == 1.0 and contain[5, 100] == 0.0
+
+
+def test_a_small_edit_on_a_dimmed_surface_is_not_matted_away():
+    """An edit covering the middle of a print dimmed to a quarter under a side light, with
+    the sensor's noise: nothing covers the surface, so the matte must find nothing on it (the
+    layer's light, extrapolated beyond the edit, read the rest of the surface as covered)."""
+    from markeredit.occlusion import OcclusionMatte
+
+    rng = np.random.default_rng(3)
+    marker = make_poster(np.random.default_rng(11), 150, 200)
+    H = np.array([[1.0, 0, 30], [0, 1.0, 25], [0, 0, 1]])
+    ramp = np.linspace(0.18, 0.32, 200, dtype=np.float32)[None, :, None]   # a quarter, lit from one side
+    alpha = np.zeros((150, 200), np.float32)
+    alpha[55:95, 75:125] = 1.0                                               # the edit: its middle
+    layer = Layer(np.full((150, 200, 3), (220, 30, 30), np.uint8), alpha)
+    matte = OcclusionMatte((150, 200))
+    for i in range(3):
+        frame = np.full((200, 260, 3), 20.0, np.float32)
+        frame[25:175, 30:230] = marker * ramp
+        frame = np.clip(frame + rng.normal(0, 3.0, frame.shape), 0, 255).astype(np.uint8)
+        got = composite(frame, layer, _state(H), marker=marker, occlusion=matte)
+    assert got.matte is not None and float(got.matte.mean()) < 0.01
+    edit = got.frame[25 + 60:25 + 90, 30 + 80:30 + 120].astype(float)
+    assert edit[..., 0].mean() > 2 * edit[..., 1].mean()    # the red edit shows, dimmed
