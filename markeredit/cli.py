@@ -42,7 +42,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     # SIFT+H polished by optical flow by default on video: as exact as the network on flat
     # markers, it follows bends, and it is several times faster (see the README's benchmarks).
     p.add_argument("--method", default="sift-h+flow", help="nm_core method: sift-h+flow (default), "
-                   "sift-h, neural, neural+flow, neural-only, orb-h")
+                   "hybrid (sift-h+flow, with MarkerNet where it doubts: dim light), sift-h, neural, "
+                   "neural+flow, neural-only, orb-h")
     p.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -170,6 +171,7 @@ def _check_outputs(a, photo: bool, media=(), others=()):
     a map archive) can be written in."""
     from nm_core.cli import check_device
     from nm_core.images import check_image_output
+    from nm_core.matchers import uses_network
     from nm_core.outputs import check_outputs, check_suffix
 
     from .video import check_video_output
@@ -191,7 +193,7 @@ def _check_outputs(a, photo: bool, media=(), others=()):
             check_image_output(o, f"{what} (the input {a.video} is a photo)")
         elif o:
             check_video_output(o, what)
-    if "neural" in a.method:
+    if uses_network(a.method):
         check_device(a.device)
 
 

@@ -42,6 +42,7 @@ class TrackerConfig:
     outline: bool = True            # measure the corners on the marker's outline (outline.py)
     fade_seconds: float = 0.2       # inserts fade in over this time after (re)acquisition
     smooth: bool = True
+    remember_seconds: float = 1.0   # after a loss, the last seen map is where a search starts for this long
 
 
 @dataclass(frozen=True)
@@ -208,6 +209,7 @@ class MarkerTracker:
         self.fps = fps
         self.warm = matcher.accepts_init
         self.prev: Correspondence | None = None
+        self.last: tuple[int, Correspondence] | None = None   # the last frame seen, and its answer
         self.alpha = 1.0 if shown else 0.0
         self.index = -1
         self.outline = Outline(marker) if config.outline else None
@@ -218,6 +220,14 @@ class MarkerTracker:
         mean = float(c.confidence[vis].mean()) if vis.any() else 0.0
         return c.homography is not None and share >= self.cfg.min_visible, mean
 
+    def _sure(self, c: Correspondence) -> bool:
+        seen, mean = self._seen(c)
+        return seen and mean >= self.cfg.reacquire_below
+
+    def _recent(self) -> bool:
+        """Whether the marker was last seen within ``remember_seconds``."""
+        return self.last is not None and self.index - self.last[0] <= self.cfg.remember_seconds * self.fps
+
     def update(self, frame: np.ndarray) -> TrackState:
         """Track the marker into the next frame."""
         self.index += 1
@@ -226,9 +236,13 @@ class MarkerTracker:
         c = None
         if self.warm and self.prev is not None:
             c = self.matcher.match(self.marker, frame, init=self.prev.map)
-            seen, mean = self._seen(c)
-            reacquired = not (seen and mean >= self.cfg.reacquire_below)
-        if c is None or reacquired:
+            reacquired = not self._sure(c)
+        elif self.warm and self._recent():
+            # lost a moment ago: the marker is most likely still near where it was last seen
+            c = self.matcher.match(self.marker, frame, init=self.last[1].map)
+            if not self._sure(c):
+                c = None
+        if c is None or reacquired and not self._sure(c):
             c = self.matcher.match(self.marker, frame)
         seen, mean = self._seen(c)
         if not seen:
@@ -236,6 +250,7 @@ class MarkerTracker:
             self.alpha = 0.0
             return TrackState(self.index, mean_confidence=mean, reacquired=reacquired)
         self.prev = c
+        self.last = (self.index, c)
         hm, wm = self.marker.shape[:2]
         H, m = c.homography, c.map
         planar = is_homography_map(c.map, c.homography)

@@ -119,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_match(a) -> int:
     from . import load_matcher
+    from .matchers import uses_network
     from .images import check_image_output, load_image, save_image
     from .outputs import atomic_output, check_outputs, check_suffix
     from .viz import visualize
@@ -129,7 +130,7 @@ def cmd_match(a) -> int:
     check_suffix(a.output, (".npz",), "a match archive (-o)")
     if a.viz:
         check_image_output(a.viz, "--viz")
-    if a.method is None or "neural" in a.method:
+    if a.method is None or uses_network(a.method):
         check_device(a.device)
     matcher = load_matcher(a.method, weights=a.weights, device=a.device)
     t0 = time.perf_counter()
@@ -176,6 +177,7 @@ def cmd_synth(a) -> int:
 
 def cmd_eval(a) -> int:
     from . import load_matcher
+    from .matchers import uses_network
     from .evaluate import evaluate, format_table, to_json
     from .outputs import atomic_output, check_output, check_suffix
     from .pairs import pair_dirs
@@ -184,7 +186,7 @@ def cmd_eval(a) -> int:
     if a.json:
         check_output(a.json, inputs=(a.folder, a.weights), overwrite=a.overwrite)
         check_suffix(a.json, (".json",), "a --json of scores")
-    if any("neural" in m for m in a.method):
+    if any(uses_network(m) for m in a.method):
         check_device(a.device)
     matchers = [load_matcher(n, weights=a.weights, device=a.device) for n in a.method]
     summaries, scores = evaluate(a.folder, matchers, quiet=a.quiet)

@@ -17,11 +17,14 @@ class Correspondence:
                 (pixel centres at integers, x right, y down); NaN where unknown.
     confidence: float32 ``(Hm, Wm)`` in ``[0, 1]``; 0 where the marker is not visible.
     homography: float64 ``(3, 3)`` best-fit marker->image homography, or None.
+    score:      how well the image shows the marker along the map (``metrics.band_correlation``,
+                near 0 where it is not there, 1 at best), where the matcher measured it; else None.
     """
 
     map: np.ndarray
     confidence: np.ndarray
     homography: np.ndarray | None
+    score: float | None = None
 
     @staticmethod
     def failed(hm: int, wm: int) -> "Correspondence":

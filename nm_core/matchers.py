@@ -1,6 +1,7 @@
 """The registry of matchers behind ``nm_core.load_matcher``: method names to builders."""
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 
 from .classical import ORB_H, SIFT_H, KeypointHomographyMatcher
@@ -26,14 +27,29 @@ def _neural(start: bool, name: str) -> Callable[..., Matcher]:
     return build
 
 
+def _hybrid(weights: str | None, device: str) -> Matcher:
+    from .hybrid import HybridMatcher
+
+    if weights is not None and not os.path.isfile(weights):   # said now, not mid-video
+        raise ValueError(f"{weights}: no such weights file")
+    return HybridMatcher(PolishedMatcher(KeypointHomographyMatcher(SIFT_H, "sift-h")),
+                         lambda: _neural(True, "neural")(weights, device))
+
+
 # name -> builder(weights, device); "<name>+flow" wraps any of them in the polish
 BUILDERS: dict[str, Callable[[str | None, str], Matcher]] = {
     "sift-h": lambda weights, device: KeypointHomographyMatcher(SIFT_H, "sift-h"),
     "orb-h": lambda weights, device: KeypointHomographyMatcher(ORB_H, "orb-h"),
     "neural": _neural(True, "neural"),
     "neural-only": _neural(False, "neural-only"),
+    "hybrid": _hybrid,
 }
-METHODS = ("sift-h", "orb-h", "neural", "neural-only", "sift-h+flow", "neural+flow")
+METHODS = ("sift-h", "orb-h", "neural", "neural-only", "sift-h+flow", "neural+flow", "hybrid")
+
+
+def uses_network(name: str) -> bool:
+    """Whether the method runs MarkerNet (and so needs torch, the weights and a device)."""
+    return "neural" in name or name == "hybrid"
 
 
 def load_matcher(name: str | None = None, *, weights: str | None = None, device: str = "cpu") -> Matcher:
@@ -43,6 +59,7 @@ def load_matcher(name: str | None = None, *, weights: str | None = None, device:
     ``"neural"``: MarkerNet, warm-started from SIFT+H where that finds the marker.
     ``"neural-only"``: MarkerNet alone, no classical start.
     ``"<method>+flow"``: that method's answer polished by optical flow (``polish.py``).
+    ``"hybrid"``: ``"sift-h+flow"``, with ``"neural"`` asked where it doubts (``hybrid.py``).
     weights: a MarkerNet checkpoint (default: the weights shipped in the package).
     """
     name = name or default_method()

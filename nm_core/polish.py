@@ -16,7 +16,7 @@ forward by the same flow, if the marker's detail is still there along it.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -340,13 +340,14 @@ class PolishedMatcher:
         score = -1.0
         if c.homography is not None:
             score = band_correlation(marker, image, c.map, c.visible & inside(c.map, *image.shape[:2]))
+            c = replace(c, score=score)
             if score >= CARRY_CHECK:
                 return c
         carried, carried_score = self.carried(marker, image, init)
         # clearly better only: blur lowers both scores alike, and there a flow carried from
         # frame to frame drifts along the blur while its correlation barely moves
         better = carried_score >= (CARRY_MIN_NCC if score < 0 else score + CARRY_MARGIN)
-        return carried if better and carried_score >= CARRY_MIN_NCC else c
+        return replace(carried, score=carried_score) if better and carried_score >= CARRY_MIN_NCC else c
 
     def followed(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray) -> Correspondence | None:
         """The marker followed from the last frame's map ``init`` ``(Hm, Wm, 2)`` where that was
@@ -360,9 +361,10 @@ class PolishedMatcher:
             return None
         m = homography_map(H, hm, wm)
         shown = inside(m, *image.shape[:2])
-        if band_correlation(marker, image, m, shown) < CARRY_CHECK:
+        score = band_correlation(marker, image, m, shown)
+        if score < CARRY_CHECK:
             return None
-        return Correspondence(m, shown.astype(np.float32), H)
+        return Correspondence(m, shown.astype(np.float32), H, score)
 
     def _polished(self, marker: np.ndarray, image: np.ndarray, c: Correspondence,
                   init: np.ndarray | None) -> Correspondence:
