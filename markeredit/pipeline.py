@@ -326,11 +326,13 @@ def propagate(video: str | os.PathLike, edits: Sequence[Edit], output: str | os.
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
         before = stack.enter_context(DiskArray(Path(tmp) / "before.raw", (H, W, 3), np.uint8)) if keyframe else None
         key = None
-        for i, frame in enumerate(read_frames(video)):
-            if i == keyframe:
-                key = frame.copy()
-                break
-            before[i] = frame
+        # closed here, not when collected: an interrupt while the decoder stops must land
+        with contextlib.closing(read_frames(video)) as frames:
+            for i, frame in enumerate(frames):
+                if i == keyframe:
+                    key = frame.copy()
+                    break
+                before[i] = frame
         if key is None:
             raise VideoError(f"{video}: could not decode frame {keyframe}")
         surfaces, places = edit_surfaces(edits, key)
