@@ -197,13 +197,24 @@ def _check_outputs(a, photo: bool, media=(), others=()):
         check_device(a.device)
 
 
-def _report(a, verb: str, visible: list[int], frames: int, output: str) -> int:
+def _checks(t) -> str:
+    """What a user must look at in a track (``tracker.Tally``), or nothing."""
+    said = []
+    if t.refound:
+        said.append(f"re-found {t.refound} {'time' if t.refound == 1 else 'times'} after a loss")
+    if t.doubtful:
+        said.append(f"doubtful in {t.doubtful}")
+    return f" ({', '.join(said)})" if said else ""
+
+
+def _report(a, verb: str, tallies: list, frames: int, output: str) -> int:
     """One line per marker; exit 3 (with a warning) when a marker was never found."""
     many = len(a.marker) > 1
-    for name, seen in zip(a.marker, visible):
+    for name, t in zip(a.marker, tallies):
         who = f" {name}:" if many else ""
-        print(f"{a.video}:{who} {verb} {seen} of {frames} {'frames' if frames != 1 else 'frame'} -> {output}")
-    missing = [name for name, seen in zip(a.marker, visible) if seen == 0]
+        print(f"{a.video}:{who} {verb} {t.seen} of {frames} {'frames' if frames != 1 else 'frame'}"
+              f"{_checks(t)} -> {output}")
+    missing = [name for name, t in zip(a.marker, tallies) if t.seen == 0]
     for name in missing:
         log.warning(f"the marker {name} was not found in {a.video}")
     return 3 if missing else 0
@@ -258,7 +269,7 @@ def cmd_track(a) -> int:
         r = save_track_image(image, markers, matcher, files, meta, names=a.marker, run=_run_options(a, (a.video, *a.marker)))
     else:
         r = save_track(a.video, markers, matcher, files, meta, names=a.marker, run=_run_options(a, tuple(a.marker)))
-    return _report(a, "marker visible in", r.visible, r.frames, a.output)
+    return _report(a, "marker visible in", r.tallies, r.frames, a.output)
 
 
 def cmd_insert_ad(a) -> int:
@@ -266,6 +277,7 @@ def cmd_insert_ad(a) -> int:
     from nm_core.images import is_image
 
     from .pipeline import insert_ad, save_insert_ad_image
+    from .tracker import Tally
 
     if len(a.marker) != len(a.ad):
         raise ValueError(f"give one --ad per --marker ({len(a.marker)} markers, {len(a.ad)} ads)")
@@ -279,14 +291,14 @@ def cmd_insert_ad(a) -> int:
         _check_outputs(a, True, media=((a.output, "output"), (a.debug, "--debug")))
         r = save_insert_ad_image(photo, markers, ads, a.output, _matcher(a), fit=a.fit, render=render,
                                  debug=a.debug, run=_run_options(a, (a.video, *a.marker, *a.ad)))
-        return _report(a, "ad inserted in", [int(s.visible) for s in r.states], 1, a.output)
+        return _report(a, "ad inserted in", [Tally.of([s]) for s in r.states], 1, a.output)
     from .video import probe
 
     probe(a.video)
     _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
     r = insert_ad(a.video, markers, ads, a.output, _matcher(a), fit=a.fit, render=render, debug=a.debug,
                   run=_run_options(a, (*a.marker, *a.ad)), exports=_exports(a))
-    return _report(a, "ad inserted in", r.visible, r.frames, a.output)
+    return _report(a, "ad inserted in", r.tallies, r.frames, a.output)
 
 
 def cmd_propagate(a) -> int:
@@ -315,7 +327,7 @@ def cmd_propagate(a) -> int:
     edits = [Edit(rgb, alpha, region, name) for (rgb, alpha), region, name in zip(layers, regions, a.marker)]
     r = propagate(a.video, edits, a.output, _matcher(a), keyframe=a.keyframe, render=_render_options(a),
                   debug=a.debug, run=_run_options(a, tuple(a.marker)), exports=_exports(a))
-    return _report(a, "edit carried to", r.visible, r.frames, a.output)
+    return _report(a, "edit carried to", r.tallies, r.frames, a.output)
 
 
 def cmd_batch(a) -> int:

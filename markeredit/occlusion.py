@@ -320,6 +320,8 @@ class OcclusionMatte:
         asked for only when something is found to cover the marker.
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
+        # a camera's sensor clips: a print lit beyond full scale shows as white, not covered
+        expected = np.minimum(expected, 255.0)
         if self.grey:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)

@@ -30,16 +30,22 @@ from .options import RenderOptions, TrackFiles, RunOptions
 from .render import Rendered, Renderer, Surface
 from .stages import pipelined
 from .track import FrameTrack, MapArchive, frame_record, tracks_to_csv, tracks_to_json
-from .tracker import MarkerTracker, TrackerConfig, TrackState, track_many
+from .tracker import MarkerTracker, Tally, TrackerConfig, TrackState, track_many
 from .video import VideoError, VideoInfo, atomic_video, probe, read_frames
 
 
 @dataclass(frozen=True)
 class RunSummary:
-    """What a command did: frames processed and, per marker, the frames where it was seen."""
+    """What a command did: frames processed and, per marker, what its track did (``Tally``)."""
 
     frames: int
-    visible: list[int]
+    tallies: list[Tally]
+
+    @property
+    def visible(self) -> list[int]:
+        """Per marker, the frames where it was seen."""
+        return [t.seen for t in self.tallies]
+
 
 
 def _write_tracks(files: TrackFiles, meta: dict, names: list[str], markers: Sequence[np.ndarray],
@@ -147,7 +153,10 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher:
             for frame, states in items:
                 yield frame, states, measure.draw(frame, states, stack=False) if measure is not None else None
 
+        tallies = [Tally() for _ in markers]
         for i, (frame, states, measured) in enumerate(_staged(read_frames(video), [track, draw], run)):
+            for t, s in zip(tallies, states):
+                t.add(s)
             records = [frame_record(s, info.fps, m.shape[:2]) for s, m in zip(states, markers)]
             for k, rec in enumerate(records):
                 tracks[k].append(rec)
@@ -169,7 +178,7 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher:
             write_report(files.report, tracks, info.fps, (info.width, info.height),
                          [m.shape[1::-1] for m in markers], names, report.coverage, report.thumbnails(),
                          overwrite=run.overwrite, inputs=ins)
-    return RunSummary(len(tracks[0]), [sum(t.visible for t in tr) for tr in tracks])
+    return RunSummary(len(tracks[0]), tallies)
 
 
 def _debug_view(frame: np.ndarray, states: Sequence[TrackState], markers: Sequence[np.ndarray]) -> np.ndarray:
@@ -223,7 +232,7 @@ def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher: 
             write_report(files.report, tracks, 1.0, image.shape[1::-1], [m.shape[1::-1] for m in markers],
                          names, report.coverage, report.thumbnails(), overwrite=run.overwrite,
                          inputs=run.inputs)
-    return RunSummary(1, [int(s.visible) for s in states])
+    return RunSummary(1, [Tally.of([s]) for s in states])
 
 
 def _ad_surfaces(markers: Sequence[np.ndarray], ads: Sequence[np.ndarray], fit: str) -> list[Surface]:
@@ -263,7 +272,7 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
                 yield states, renderer.draw(frame, states)
 
         _write_rendered(_staged(read_frames(video), [track, draw], run), out, dbg, ex, bar, markers, info.fps)
-    return RunSummary(renderer.frames, renderer.seen)
+    return RunSummary(renderer.frames, renderer.tallies)
 
 
 @dataclass(frozen=True)
@@ -382,4 +391,4 @@ def propagate(video: str | os.PathLike, edits: Sequence[Edit], output: str | os.
                     yield states, renderer.draw(frame, states, exact=is_key)
 
             _write_rendered(_staged(read_frames(video), [track, draw], run), out, dbg, ex, bar, markers, info.fps)
-    return RunSummary(renderer.frames, renderer.seen)
+    return RunSummary(renderer.frames, renderer.tallies)

@@ -12,7 +12,7 @@ from .debugview import debug_frame
 from .motionblur import Shutter, marker_motion
 from .occlusion import OcclusionMatte, is_grey
 from .options import PASTE, RenderOptions
-from .tracker import TrackState
+from .tracker import Tally, TrackState
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class Renderer:
                        if options.occlusion else None for s in self.surfaces]
         self.shutters = [Shutter() for _ in self.surfaces]   # the camera's, as each surface shows it
         self.last: list[TrackState | None] = [None] * len(self.surfaces)
-        self.seen = [0] * len(self.surfaces)   # frames each surface was visible in
+        self.tallies = [Tally() for _ in self.surfaces]   # what each surface's track did
         self.frames = 0
 
     def draw(self, frame: np.ndarray, states: Sequence[TrackState], exact: bool = False,
@@ -62,7 +62,7 @@ class Renderer:
         out, view, drawn = frame, frame if self.debug else None, []
         for k, (surface, s) in enumerate(zip(self.surfaces, states)):
             hw = surface.marker.shape[:2]
-            self.seen[k] += s.visible
+            self.tallies[k].add(s)
             motion = marker_motion(self.last[k], s, hw) if opt.motion_blur else None
             self.last[k] = s
             d = composite(out if stack else frame, surface.layer, s, opt.planar, marker=surface.marker, relight=opt.relight,

@@ -13,6 +13,7 @@ shake), the frame keeps its measurement.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import cv2
@@ -71,6 +72,36 @@ class TrackState:
         """The marker exactly where ``homography`` puts it, fully shown: a known placement,
         not a tracked one (the keyframe of an edit)."""
         return TrackState(index, homography=homography, visible=True, alpha=1.0, mean_confidence=1.0)
+
+
+@dataclass
+class Tally:
+    """What a user must check of one marker's track: frames it was ``seen`` in, times it was
+    ``refound`` after being lost, and frames seen but ``doubtful`` (mean confidence under
+    ``FULLY_SHOWN``: an insert there is faded)."""
+
+    seen: int = 0
+    refound: int = 0
+    doubtful: int = 0
+    _was_lost: bool = False
+
+    @staticmethod
+    def of(states: Sequence[TrackState]) -> Tally:
+        """The tally of one marker's states, in frame order."""
+        t = Tally()
+        for s in states:
+            t.add(s)
+        return t
+
+    def add(self, s: TrackState) -> None:
+        """Count the next frame's state."""
+        if not s.visible:
+            self._was_lost = True
+            return
+        self.seen += 1
+        self.refound += self._was_lost
+        self.doubtful += s.mean_confidence < FULLY_SHOWN
+        self._was_lost = False
 
 
 def _fit_centre(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:

@@ -226,3 +226,17 @@ def test_a_small_edit_on_a_dimmed_surface_is_not_matted_away():
     assert got.matte is not None and float(got.matte.mean()) < 0.01
     edit = got.frame[25 + 60:25 + 90, 30 + 80:30 + 120].astype(float)
     assert edit[..., 0].mean() > 2 * edit[..., 1].mean()    # the red edit shows, dimmed
+
+
+def test_a_print_lit_beyond_full_scale_is_white_not_covered():
+    """Light at 130%: the print's pale parts clip to white in the frame. That is the sensor,
+    not an occluder (the expected marker, unclipped, is far brighter there)."""
+    from markeredit.occlusion import OcclusionMatte
+
+    marker = make_poster(np.random.default_rng(6), 160, 200).astype(np.float32)
+    marker[40:120, 50:150] = np.maximum(marker[40:120, 50:150], 230)    # a pale patch
+    expected = marker * 1.3
+    frame = np.clip(expected, 0, 255)
+    p = np.stack(np.meshgrid(np.arange(200), np.arange(160)), -1).astype(np.float32)
+    matte = OcclusionMatte((160, 200), still=True)(frame, expected, p)
+    assert float(matte.mean()) < 0.005

@@ -138,3 +138,15 @@ def test_checked_against_the_frames_noise_is_still_smoothed():
     raw_rmse, raw_jit = errors(noisy, truth)
     rmse, jit = errors(out, truth)
     assert rmse < 0.75 * raw_rmse and jit < 0.5 * raw_jit, (rmse, raw_rmse, jit, raw_jit)
+
+
+def test_the_tally_counts_what_a_user_must_check():
+    from markeredit.tracker import Tally
+
+    H = np.eye(3)
+    seen = lambda i, conf=1.0: TrackState(i, homography=H, visible=True, alpha=1.0, mean_confidence=conf,
+                                          reacquired=True)
+    states = [seen(0), TrackState(1), TrackState(2), seen(3), seen(4, conf=0.5), TrackState(5), seen(6)]
+    t = Tally.of(states)
+    # the first frame's cold start is no re-finding; each return after a loss is one
+    assert (t.seen, t.refound, t.doubtful) == (4, 2, 1)
