@@ -239,24 +239,28 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             light = _light(roi, seen, covered, clean, sigma)
             expected = light(seen)
             surface = shows > 0.99
+            beyond = bool((surface & ~covered).any())   # the layer covers part of the surface
+            on_surface = _under_gain(roi, seen, surface, sigma) if beyond and (
+                occlusion is not None or motion is not None and (shutter is None or shutter.due)) else None
             judged = expected
-            if occlusion is not None and (surface & ~covered).any():
-                # The matte judges the whole surface, and the layer's light, extrapolated
-                # beyond a small edit, tends to none (a dimmed surface read as covered): it is
-                # judged under the light measured on all of it.
-                judged = _light(roi, seen, surface, _under_gain(roi, seen, surface, sigma)[1], sigma)(seen)
+            if occlusion is not None and beyond:
+                # The matte judges the whole surface, and the layer's light, extrapolated far
+                # beyond a small edit, tends to none (a dimmed surface read as covered): beyond
+                # the layer, it is judged under the light measured on all of the surface.
+                whole = _light(roi, seen, surface, on_surface[1], sigma)(seen)
+                judged = np.where(covered[..., None], expected, whole)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
                 shutter = shutter or Shutter()
                 view, usable = expected, clean
-                if shutter.due and (surface & ~covered).any():
+                if shutter.due and beyond:
                     # The layer covers part of the surface (an edit, an ad's bars): the
                     # shutter is the camera's, read on all of it (under a small edit, too few
                     # pixels say anything) against the gain measured there (the layer's light,
                     # extrapolated beyond it, misread a steady print as blurred by its whole
                     # motion). A ratio of gradient energies barely needs the tone curve: with
                     # it, a gamma between print and frame is read no better.
-                    view, usable = _under_gain(roi, seen, surface, sigma)
+                    view, usable = on_surface
                 L = shutter.length(roi, view, surface, usable, motion, p)
                 angle = float(np.arctan2(motion.shift[1], motion.shift[0]))
                 sharp = judged

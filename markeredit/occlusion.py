@@ -342,7 +342,8 @@ class OcclusionMatte:
         if self._nothing_covers(off / tol, on):
             return self._clear(on)
         other = blurs() if blurs is not None else Blurs()
-        variants = tuple(grey(v) for v in other.variants) if self.grey else other.variants
+        variants = tuple(np.minimum(v, 255.0) for v in other.variants)
+        variants = tuple(grey(v) for v in variants) if self.grey else variants
         for e in (*self._defocus(frame, sharp, on), *variants):
             off = np.minimum(off, off_by(e))
         # a highlight's white is judged against the noise alone: the print's contrast

@@ -14,7 +14,7 @@ shake), the frame keeps its measurement.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -52,7 +52,8 @@ class TrackState:
 
     map ``(Hm, Wm, 2)`` and confidence ``(Hm, Wm)`` after smoothing; homography ``(3, 3)``
     (smoothed) or None; visible; alpha in [0, 1], the opacity an insert gets (fades);
-    mean_confidence over the visible pixels; reacquired: whether this frame started cold;
+    mean_confidence over the visible pixels; reacquired: whether the marker was not followed from
+    the last frame here (found from scratch, or from the last frame it was seen in);
     corners ``(4, 2)``: the marker's outer corners in the frame (measured on its outline where
     the frame shows it, see ``outline.py``; smoothed), or None (then the homography's).
     """
@@ -83,7 +84,7 @@ class Tally:
     seen: int = 0
     refound: int = 0
     doubtful: int = 0
-    _was_lost: bool = False
+    _was_lost: bool = field(default=False, init=False, repr=False, compare=False)
 
     @staticmethod
     def of(states: Sequence[TrackState]) -> Tally:
@@ -96,7 +97,7 @@ class Tally:
     def add(self, s: TrackState) -> None:
         """Count the next frame's state."""
         if not s.visible:
-            self._was_lost = True
+            self._was_lost = self.seen > 0   # a marker that comes into view later was not lost
             return
         self.seen += 1
         self.refound += self._was_lost
@@ -271,8 +272,6 @@ class MarkerTracker:
         elif self.warm and self._recent():
             # lost a moment ago: the marker is most likely still near where it was last seen
             c = self.matcher.match(self.marker, frame, init=self.last[1].map)
-            if not self._sure(c):
-                c = None
         if c is None or reacquired and not self._sure(c):
             c = self.matcher.match(self.marker, frame)
         seen, mean = self._seen(c)

@@ -7,8 +7,10 @@ several times slower. So every frame is matched classically first, and where tha
 doubtful (no marker, a ``band_correlation`` with the image below ``DOUBT``, or a marker that
 was flat a frame ago bent to fit) MarkerNet is
 asked too, from the same start (in a video, the last good frame's map), and the answer that
-shows the marker better wins. Where the classical answer is sure again, it alone is used:
-the network costs nothing on the frames the classical path handles.
+shows the marker better wins. Where the classical answer is sure, it alone is used: the
+network costs nothing on the frames the classical path handles, and is never loaded where
+it handles them all. A print flat a frame ago that the classical answer bends is taken flat
+(its homography) in any light: a fast pan blurs a flat sign into a bent map as dim light does.
 """
 from __future__ import annotations
 
@@ -27,15 +29,18 @@ AT_LEAST = 0.3   # a network answer that shows the marker less than this is no a
 BENT_BY = 0.05   # a bend of a marker flat a frame ago that shows it better by more: the network is asked
 
 
+NOT_FOUND = -1.0  # the score of no answer
+
+
 def score(marker: np.ndarray, image: np.ndarray, c: Correspondence) -> float:
     """``c.score``, or the band correlation of ``marker`` with ``image`` along ``c``'s map
-    where it shows the marker (-1 where the marker was not found)."""
+    where it shows the marker (``NOT_FOUND`` where the marker was not found)."""
     if c.homography is None:
-        return -1.0
+        return NOT_FOUND
     if c.score is not None:
         return c.score
     shown = c.visible & inside(c.map, *image.shape[:2])
-    return band_correlation(marker, image, c.map, shown) if shown.any() else -1.0
+    return band_correlation(marker, image, c.map, shown) if shown.any() else NOT_FOUND
 
 
 class HybridMatcher:
@@ -57,9 +62,8 @@ class HybridMatcher:
     @staticmethod
     def _flattened(marker: np.ndarray, image: np.ndarray, c: Correspondence) -> Correspondence:
         """``c`` as its homography's map, scored."""
-        m = homography_map(c.homography, *marker.shape[:2])
-        shown = c.visible & inside(m, *image.shape[:2])
-        return replace(c, map=m, score=band_correlation(marker, image, m, shown) if shown.any() else -1.0)
+        flat = replace(c, map=homography_map(c.homography, *marker.shape[:2]), score=None)
+        return replace(flat, score=score(marker, image, flat))
 
     def match(self, marker: np.ndarray, image: np.ndarray, init: np.ndarray | None = None) -> Correspondence:
         """As every matcher; ``init`` ``(Hm, Wm, 2)``: the last good frame's map, where both

@@ -49,7 +49,7 @@ METHODS = ("sift-h", "orb-h", "neural", "neural-only", "sift-h+flow", "neural+fl
 
 def uses_network(name: str) -> bool:
     """Whether the method runs MarkerNet (and so needs torch, the weights and a device)."""
-    return "neural" in name or name == "hybrid"
+    return "neural" in name or name.removesuffix(FLOW) == "hybrid"
 
 
 def load_matcher(name: str | None = None, *, weights: str | None = None, device: str = "cpu") -> Matcher:
@@ -64,7 +64,7 @@ def load_matcher(name: str | None = None, *, weights: str | None = None, device:
     """
     name = name or default_method()
     base = name.removesuffix(FLOW)
-    if base not in BUILDERS:
+    if base not in BUILDERS or name == "hybrid" + FLOW:   # the hybrid's classical path is polished
         raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
     matcher = BUILDERS[base](weights, device)
     return PolishedMatcher(matcher) if name.endswith(FLOW) else matcher

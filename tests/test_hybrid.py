@@ -1,6 +1,8 @@
 """The hybrid matcher: the network is asked only where the classical answer is doubtful, and
 its answer is taken only where it shows the marker better; the tracker starts a search after
 a loss from where the marker was last seen."""
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -57,6 +59,25 @@ def test_where_the_classical_path_loses_or_slides_off_the_marker_the_network_ans
         assert h.network.inits[0] is not None       # from the same start
 
 
+class Scored(Fixed):
+    """An answer with the score its matcher measured."""
+
+    def __init__(self, H, s, name="scored"):
+        super().__init__(H, name)
+        self.s = s
+
+    def match(self, marker, image, init=None):
+        self.inits.append(init)
+        return replace(_answer(self.H), score=self.s)
+
+
+def test_the_network_must_show_the_marker_clearly_better_to_be_taken():
+    for net, taken in ((0.53, False), (0.56, True)):     # classical 0.5: doubtful
+        h = HybridMatcher(Scored(RIGHT, 0.5), lambda: Scored(WRONG, net, "net"))
+        c = h.match(MARKER, _image())
+        assert h.asked == 1 and np.allclose(c.homography, WRONG if taken else RIGHT), net
+
+
 def test_a_network_answer_that_shows_the_marker_worse_is_not_taken():
     h = HybridMatcher(Fixed(None), lambda: Fixed(WRONG, "net"))
     assert not h.match(MARKER, _image()).found          # a wrong answer is no answer
@@ -82,7 +103,7 @@ def test_after_a_loss_the_search_starts_where_the_marker_was_last_seen_for_a_whi
     states = [t.update(_image()) for _ in range(3)]
     assert [s.visible for s in states] == [True, False, True]
     assert m.inits[0] is None and m.inits[1] is not None and m.inits[2] is None
-    assert m.inits[3] is not None and states[2].reacquired      # frame 2 started from frame 0's map
+    assert np.array_equal(m.inits[3], homography_map(RIGHT, 120, 160)) and states[2].reacquired   # frame 0's
     m = Blinking(lost=set(range(1, 9)))
     t = MarkerTracker(m, MARKER, fps=2.0, config=TrackerConfig(remember_seconds=1.0))
     for _ in range(6):

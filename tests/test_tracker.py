@@ -150,3 +150,5 @@ def test_the_tally_counts_what_a_user_must_check():
     t = Tally.of(states)
     # the first frame's cold start is no re-finding; each return after a loss is one
     assert (t.seen, t.refound, t.doubtful) == (4, 2, 1)
+    # a marker that comes into view later was not lost before
+    assert Tally.of([TrackState(0), TrackState(1), seen(2), seen(3)]).refound == 0
