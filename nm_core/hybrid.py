@@ -27,8 +27,6 @@ DOUBT = 0.6      # band correlation under which the classical answer is checked 
 BETTER = 0.05    # ... and replaced where the network's shows the marker better by this much
 AT_LEAST = 0.3   # a network answer that shows the marker less than this is no answer
 BENT_BY = 0.05   # a bend of a marker flat a frame ago that shows it better by more: the network is asked
-
-
 NOT_FOUND = -1.0  # the score of no answer
 
 
