@@ -315,6 +315,7 @@ def run_real(method: str, data: Path, frames: int, out: Path) -> list[dict]:
     rows: list = []
     results = []
     real_footage.OPTIONS[:] = []
+    (out / "real-dim").mkdir(parents=True, exist_ok=True)
     ad = out / "ad.png"
     nm_core.save_image(ad, real_footage.ad_picture())
     for k, clip in enumerate(sorted(data.glob("*.mp4"))):
