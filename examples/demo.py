@@ -78,7 +78,7 @@ def contact_sheet(videos: list[tuple[str, Path]], picks: list[int], path: Path) 
 def main() -> None:
     ap = argparse.ArgumentParser(description="markeredit demo")
     ap.add_argument("-o", "--out", default="out/demo")
-    ap.add_argument("--method", default="sift-h+flow", help="as the commands' --method (their default)")
+    ap.add_argument("--method", default="hybrid", help="as the commands' --method (their default)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

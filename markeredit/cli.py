@@ -39,10 +39,11 @@ def _crf(text: str) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    # SIFT+H polished by optical flow by default on video: as exact as the network on flat
-    # markers, it follows bends, and it is several times faster (see the README's benchmarks).
-    p.add_argument("--method", default="sift-h+flow", help="nm_core method: sift-h+flow (default), "
-                   "hybrid (sift-h+flow, with MarkerNet where it doubts: dim light), sift-h, neural, "
+    # The hybrid by default on video: SIFT+H polished by optical flow (as exact as the network
+    # on flat markers, it follows bends, several times faster), with MarkerNet only where that
+    # doubts, in dim light above all (see the README's benchmarks).
+    p.add_argument("--method", default="hybrid", help="nm_core method: hybrid (default: sift-h+flow, "
+                   "with MarkerNet where it doubts, as in dim light), sift-h+flow, sift-h, neural, "
                    "neural+flow, neural-only, orb-h")
     p.add_argument("--weights", help="MarkerNet checkpoint for the neural methods")
     p.add_argument("--device", default="cpu", help="cpu, cuda ... (neural methods)")
