@@ -276,7 +276,7 @@ def run_cli(*args) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--method", default="sift-h+flow")
+    ap.add_argument("--method", default="hybrid")
     ap.add_argument("--out", default="data/video_bench")
     ap.add_argument("--variants", help="comma-separated subset of " + ",".join(v.name for v in VARIANTS))
     ap.add_argument("--options", default="", help="further options of insert-ad, as one string "
