@@ -1,6 +1,6 @@
 """Stress benchmark: many randomised clips per hard condition, reported by their worst clip.
 
-    python benchmarks/stress.py [--clips 8] [--frames 60] [--methods default,neural]
+    python benchmarks/stress.py [--clips 8] [--frames 60] [--methods sift-h+flow,hybrid]
                                 [--conditions dim,dim-occluder,fast-folds,real-dim]
                                 [--data ../shared/data/videos] [--out data/stress]
 
@@ -332,7 +332,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=int, default=8, help="rendered clips per condition")
     ap.add_argument("--frames", type=int, default=60, help="frames per rendered clip (and at most per real clip)")
-    ap.add_argument("--methods", default="default", help="comma-separated: default, sift-h+flow, neural, ...")
+    ap.add_argument("--methods", default="default", help="comma-separated: default (the commands' own), hybrid, sift-h+flow, neural, ...")
     ap.add_argument("--conditions", default=",".join((*SYNTHETIC, "real-dim")))
     ap.add_argument("--data", default="../shared/data/videos", help="real clips for real-dim (skipped if absent)")
     ap.add_argument("--out", default="data/stress")
