@@ -264,15 +264,16 @@ class MarkerTracker:
         """Track the marker into the next frame."""
         self.index += 1
         # re-acquisition: the marker was lost in the last frame, or the warm start failed
-        reacquired = self.prev is None
-        c = None
+        reacquired, sure = self.prev is None, False
         if self.warm and self.prev is not None:
             c = self.matcher.match(self.marker, frame, init=self.prev.map)
-            reacquired = not self._sure(c)
+            sure = self._sure(c)
+            reacquired = not sure
         elif self.warm and self._recent():
             # lost a moment ago: the marker is most likely still near where it was last seen
             c = self.matcher.match(self.marker, frame, init=self.last[1].map)
-        if c is None or reacquired and not self._sure(c):
+            sure = self._sure(c)
+        if not sure:
             c = self.matcher.match(self.marker, frame)
         seen, mean = self._seen(c)
         if not seen:
