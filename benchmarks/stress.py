@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,10 +45,10 @@ import nm_core
 from markeredit.composite import fit_ad
 from markeredit.video import VideoWriter, probe, read_frames
 from nm_core.geometry import marker_corners
-from nm_core.synth.flyingmarkers import render
 from nm_core.synth.photometric import shading_field
 from nm_core.synth.pool import ImagePool
 from nm_core.synth.warps import TPS, Warp
+from video_benchmark import SKIN, averaged_render, psnr, run_cli   # the renders' shared pieces
 
 W, H = 640, 480
 FPS = 30
@@ -162,8 +160,6 @@ def blob(s: Scene, t: float) -> np.ndarray:
     return cv2.resize(m.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
 
 
-SKIN = np.float32([205, 150, 120])
-
 
 def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
     """Write ``video.mp4``, ``poster.png``, ``ad.png`` and the truth: ``twin.npy`` (frames with the
@@ -194,14 +190,8 @@ def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
         gain, level = light(s, t, field) if dim else (field ** 0.3, 1.0)
         out = []
         for pic in (s.poster, adl):
-            f = np.zeros((H, W, 3), np.float32)
-            alpha = np.zeros((H, W), np.float32)
-            for w in warps:
-                img, al = render(pic, bg, w)
-                f += img.astype(np.float32) / len(warps)
-                alpha += al / len(warps)
-            skin = SKIN * (0.9 + 0.1 * np.sin(np.arange(W) / 9.0))[None, :, None]
-            f = (f * (1 - occ[..., None]) + skin * occ[..., None]) * gain[..., None]
+            f, alpha = averaged_render(pic, bg, warps)
+            f = (f * (1 - occ[..., None]) + SKIN * occ[..., None]) * gain[..., None]
             out.append(noisy(f, level, s, np.random.default_rng([s.seed, i]), s.floor))
         writer.write(out[0])
         twin[i] = out[1]
@@ -226,28 +216,23 @@ def score(out: Path, folder: Path) -> dict:
     masks = np.load(folder / "mask.npy", mmap_mode="r")
     inner = lambda m: cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SPILL_PX + 1, 2 * SPILL_PX + 1))
-    psnr, through, spill = [], [], []
+    psnrs, through, spill = [], [], []
     for i, (f, src) in enumerate(zip(read_frames(out), read_frames(folder / "video.mp4"))):
         m = inner(masks[i])
         yo, yt, ys = luma(f), luma(twin[i]), luma(src)
         if m.sum() > 100:
-            mse = float(((yo - yt)[m] ** 2).mean())
-            psnr.append(99.0 if mse == 0 else 10 * np.log10(255 ** 2 / mse))
+            psnrs.append(psnr(yo, yt, m))
             tell = m & (np.abs(yt - ys) > DIFFERS)
             if tell.sum() > 100:
                 through.append(float((np.abs(yo - ys) < np.abs(yo - yt))[tell].mean()))
         outside = ~cv2.dilate(masks[i].astype(np.uint8), grow).astype(bool)
         spill.append(float(((np.abs(yo - ys) > 24) & outside).mean()))
-    return {"psnr": psnr, "through": through, "spill": spill}
+    return {"psnr": psnrs, "through": through, "spill": spill}
 
 
 def cli(*args) -> float:
-    t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "markeredit", *map(str, args), "--overwrite", "--quiet"],
-                       capture_output=True, text=True)
-    if r.returncode not in (0, 3):
-        raise RuntimeError(f"markeredit {args[0]} failed: {r.stderr.strip()}")
-    return time.perf_counter() - t
+    """Run a markeredit command, replacing its outputs; its wall time in seconds."""
+    return run_cli(*args, "--overwrite", "--quiet")
 
 
 def run_synthetic(condition: str, method: str, clips: int, frames: int, out: Path, pool: ImagePool) -> dict:

@@ -82,6 +82,22 @@ def sensor_noise(level: float) -> float:
     return 2.0 + 6.0 * (1.0 - level) / 0.8
 
 
+# a hand's skin, with a faint texture across it
+SKIN = np.float32([205, 150, 120]) * (0.9 + 0.1 * np.sin(np.arange(W) / 9.0))[None, :, None]
+
+
+def averaged_render(pic: np.ndarray, bg: np.ndarray, warps: list[Warp]) -> tuple[np.ndarray, np.ndarray]:
+    """``pic`` over ``bg`` under each warp, averaged: a shutter open while the marker moved
+    through them. Returns ``(rgb (H, W, 3) float32, alpha (H, W))``."""
+    f = np.zeros((*bg.shape[:2], 3), np.float32)
+    alpha = np.zeros(bg.shape[:2], np.float32)
+    for w in warps:
+        img, al = render(pic, bg, w)
+        f += img.astype(np.float32) / len(warps)
+        alpha += al / len(warps)
+    return f, alpha
+
+
 def occluders(t: float, texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What passes in front of the poster at time t: a textured pole sweeping across and a
     skin-coloured hand drifting over it. Returns ``(rgb (H, W, 3) float32, alpha (H, W))``,
@@ -95,8 +111,7 @@ def occluders(t: float, texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a_pole = cv2.resize(m.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
     a_hand = cv2.resize(hand.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
     pole = cv2.resize(texture, (W, H)).astype(np.float32)
-    skin = np.float32([205, 150, 120]) * (0.9 + 0.1 * np.sin(np.arange(W) / 9.0))[None, :, None]
-    rgb = pole * (1 - a_hand[..., None]) + skin * a_hand[..., None]
+    rgb = pole * (1 - a_hand[..., None]) + SKIN * a_hand[..., None]
     return rgb, np.maximum(a_pole, a_hand)
 
 
@@ -150,12 +165,7 @@ def render_pair(variant: Variant, n: int, folder: Path, poster: np.ndarray, ad: 
         subs = [Warp(pose(t + dt * (k / 4 - 0.5)), (MH, MW), None, "tps") for k in range(5)] \
             if variant.blur else [warp]
         for pic in (poster, adl):
-            f = np.zeros((H, W, 3), np.float32)
-            alpha = np.zeros((H, W), np.float32)
-            for sw in subs:
-                img, al = render(pic, bg, sw)
-                f += img.astype(np.float32) / len(subs)
-                alpha += al / len(subs)
+            f, alpha = averaged_render(pic, bg, subs)
             if variant.occluders:
                 f = f * (1 - oa[..., None]) + orgb * oa[..., None]
             if variant.lighting:
