@@ -8,7 +8,7 @@ One render per condition is a benchmark that can be tuned to without knowing it.
 clip draws its poster and its ad from the built-in test pool (``builtin:test``: photos and
 generated posters no training run sees), and its backdrop, the poster's motion, the camera's
 pan, the light and the noise from its own seed. The seeds are fixed (``SEED``, then one per
-clip) so runs compare, and no threshold of the product is chosen on them.
+clip) so runs compare.
 
 Conditions (640x480, 30 fps):
 
