@@ -209,10 +209,10 @@ class NeuralMatcher:
         else:
             mk, rect = resize_image(marker, size), rectify_along(image, prev, size)
         ident = torch.from_numpy(pixel_grid(h, w, np.float32)).permute(2, 0, 1)[None].to(self.device)
-        out = self.model(to_tensor(mk, self.device), to_tensor(rect, self.device), ident,
-                         step.iters or self.model.cfg.iters, encoded=self.encoding(mk))
-        delta = (out.maps[-1] - ident)[0].permute(1, 2, 0).cpu().numpy()
-        vis = torch.sigmoid(out.visibility[-1][0, 0]).cpu().numpy()
+        fine, logits = self.model.refine(to_tensor(rect, self.device), self.encoding(mk), ident,
+                                         step.iters or self.model.cfg.iters)
+        delta = (fine - ident)[0].permute(1, 2, 0).cpu().numpy()
+        vis = torch.sigmoid(logits[0, 0]).cpu().numpy()
         # The residual, upsampled to marker pixels, displaces where the start is read.
         d = resize_map(delta, hm, wm) * np.float32([wm / w, hm / h])
         p = pixel_grid(hm, wm, np.float32) + d

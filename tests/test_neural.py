@@ -288,3 +288,24 @@ def test_the_marker_encoding_kept_between_frames_gives_the_same_answer(pair):
     mk = np.ascontiguousarray(pair.marker[:64, :64])
     assert m.encoding(mk) is m.encoding(mk.copy())        # kept by content, not by object
     assert m.encoding(mk) is not m.encoding(mk[::-1].copy())
+
+
+def test_inference_refine_is_the_forward_pass_last_stage():
+    """``MarkerNet.refine`` skips what only training reads; what it returns is the forward
+    pass's last map and visibility, for a warm start anywhere."""
+    import torch
+
+    torch.manual_seed(1)
+    net = MarkerNet(TINY_MODEL).eval()
+    h, w = TINY_MODEL.work_size
+    marker, image = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
+    init = torch.rand(1, 2, h, w) * w
+    enc = net.encode_marker(marker)
+    with torch.no_grad():
+        for iters in (1, 3):
+            whole = net(marker, image, init, iters, encoded=enc)
+            fine, vis = net.refine(image, enc, init, iters)
+            assert torch.allclose(fine, whole.maps[-1], atol=1e-5)
+            assert torch.allclose(vis, whole.visibility[-1], atol=1e-5)
+        with pytest.raises(ValueError, match="at least one iteration"):
+            net.refine(image, enc, init, 0)

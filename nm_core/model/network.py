@@ -136,3 +136,26 @@ class MarkerNet(nn.Module):
             maps.append(ref + 8 * up[:, :2])
             vis.append(up[:, 2:])
         return MarkerNetOutput(maps, vis, logits)
+
+    def refine(self, image: torch.Tensor, encoded: MarkerEncoding, init: torch.Tensor,
+               iters: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference from a start: ``forward(marker, image, init, iters, encoded)``'s last map
+        ``(B, 2, Hm, Wm)`` and visibility logits ``(B, 1, Hm, Wm)``, without what only training
+        reads (the global match, every earlier stage's upsampling): 1.3-1.5x as fast
+        (``benchmarks/engine_speed.py``)."""
+        if iters < 1:
+            raise ValueError(f"refine needs at least one iteration, got {iters}")
+        cfg = self.cfg
+        B, _, Hm, Wm = init.shape
+        Hi, Wi = image.shape[-2:]
+        corr = CorrPyramid(encoded.features, self.fnet(image), cfg.corr_levels, cfg.corr_radius)
+        ident8 = to_eighth(identity_map(B, Hm, Wm, (Hi, Wi), image.device))
+        ref8 = to_eighth(init)
+        coords8, h = ref8, encoded.hidden
+        scale = torch.tensor([Wi / 8, Hi / 8], device=image.device).view(1, 2, 1, 1)
+        for _ in range(iters):
+            h, step = self.update.advance(h, encoded.context, corr.lookup(coords8), (coords8 - ident8) / scale)
+            coords8 = coords8 + step
+        mask, v = self.update.heads(h)
+        up = convex_upsample(torch.cat([coords8 - ref8, v], 1), mask)
+        return init + 8 * up[:, :2], up[:, 2:]

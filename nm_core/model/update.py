@@ -46,7 +46,16 @@ class UpdateBlock(nn.Module):
         self.vis = nn.Sequential(nn.Conv2d(hidden, 32, 3, padding=1), nn.ReLU(inplace=True),
                                  nn.Conv2d(32, 1, 1))
 
-    def forward(self, h, context, corr, flow):
+    def advance(self, h, context, corr, flow):
+        """The GRU step and the map step: ``(h, step)``."""
         h = self.gru(h, torch.cat([self.motion(corr, flow), context], 1))
+        return h, self.step(h)
+
+    def heads(self, h):
+        """The upsampling mask and the visibility logit of a hidden state: ``(mask, vis)``."""
         # RAFT scales the mask logits down to balance their gradients.
-        return h, self.step(h), 0.25 * self.mask(h), self.vis(h)
+        return 0.25 * self.mask(h), self.vis(h)
+
+    def forward(self, h, context, corr, flow):
+        h, step = self.advance(h, context, corr, flow)
+        return (h, step, *self.heads(h))
