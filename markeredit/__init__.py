@@ -1,7 +1,8 @@
 """markeredit: video editing through marker correspondence, built on nm_core."""
-from importlib.metadata import PackageNotFoundError, version as _version
 
-try:
-    __version__ = _version("markeredit")
-except PackageNotFoundError:               # run from a checkout without installing
-    __version__ = "0.2.0"
+
+def __getattr__(name: str):
+    if name == "__version__":     # read on demand: importing the package stays instant
+        import nm_core
+        return nm_core.__version__
+    raise AttributeError(f"module 'markeredit' has no attribute {name!r}")

@@ -1,5 +1,12 @@
 import sys
 
-from .cli import main
+from nm_core.entry import run
 
-sys.exit(main())
+
+def main() -> int:
+    """The ``markeredit`` command."""
+    return run("markeredit", "markeredit.cli")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

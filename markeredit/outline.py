@@ -34,7 +34,7 @@ class OutlineConfig:
     min_points: int = 6        # located points per edge needed ...
     min_share: float = 0.6     # ... and this share of them on the fitted line
     max_rms: float = 0.2       # frame px: points scattered more than this do not make a line
-    max_move: float = 3.0      # frame px: a corner further than this from the map's is not trusted
+    max_move: float = 2.0      # frame px: a corner further than this from the map's (what is drawn) is not trusted
 
 
 class Outline:

@@ -7,7 +7,7 @@ are then smoothed by ``Smoother``: fixed-lag Savitzky-Golay smoothing of the fou
 which does not lag behind motion because the fit is centred (the output is a few frames
 behind the input, the content is not). The smoothing is applied to the dense map as the
 homography that moves the raw corners to the smoothed ones, so bends survive it; a bent
-marker's corners, measured on its outline (``outline.py``), are smoothed alongside. Where the
+marker's corners, measured on its outline (``outline.py``), move with the map. Where the
 smoothing would show the marker worse in the frame than the measurement (a hand-held camera's
 shake), the frame keeps its measurement.
 """
@@ -114,6 +114,7 @@ def _fit_centre(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
 
 SMOOTH_CHECKED = 0.25   # frame pixels: a smoothing that moves a corner further is checked ...
 SMOOTH_WORSE = 0.03     # ... and undone where it shows the marker worse by this (band correlation)
+CORNER_SLACK = 1.5      # frame pixels: the most a bent marker's smoothed corner strays from its map's
 
 
 class Smoother:
@@ -160,11 +161,16 @@ class Smoother:
         D = cv2.getPerspectiveTransform(raw.astype(np.float32), smooth.astype(np.float32))
         H = D @ s.homography
         m = None if s.map is None else apply_homography(D, s.map).astype(np.float32)
-        # the measured corners, smoothed over the same frames
-        measured = np.stack([(w.corners if w.corners is not None else c).reshape(-1)
-                             for w, c in zip(window[lo:hi + 1], corners[lo:hi + 1])])
-        out = replace(s, homography=H / H[2, 2], map=m,
-                      corners=_fit_centre(t, measured, self.degree).reshape(4, 2))
+        # A bent marker's corners: where the map puts them, moved as the map is, plus their bend
+        # (the offset from the homography's corners) smoothed over the same frames, within
+        # CORNER_SLACK of this frame's: a folding print's bend changes by tens of pixels between
+        # frames, and a pin smoothed past that leaves the surface every other output draws.
+        bends = np.stack([(w.corners - c if w.corners is not None else np.zeros((4, 2))).reshape(-1)
+                          for w, c in zip(window[lo:hi + 1], corners[lo:hi + 1])])
+        change = _fit_centre(t, bends, self.degree).reshape(4, 2) - bends[i - lo].reshape(4, 2)
+        change *= np.minimum(1.0, CORNER_SLACK / np.maximum(np.linalg.norm(change, axis=1, keepdims=True), 1e-9))
+        own = s.corners if s.corners is not None else raw
+        out = replace(s, homography=H / H[2, 2], map=m, corners=apply_homography(D, own) + change)
         checked = frame is not None and self.marker is not None \
             and float(np.linalg.norm(smooth - raw, axis=1).max()) > SMOOTH_CHECKED
         if checked and self._shows(s, frame) > self._shows(out, frame) + SMOOTH_WORSE:

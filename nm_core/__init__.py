@@ -7,16 +7,23 @@
 
 Pixel convention: integer coordinates are pixel centres, x right, y down.
 """
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib import import_module
 
-from .correspondence import Correspondence
-from .images import load_image, save_image
-from .matchers import METHODS, Matcher, load_matcher
-
-try:
-    __version__ = _version("markeredit")   # nm_core ships in the markeredit distribution
-except PackageNotFoundError:               # run from a checkout without installing
-    __version__ = "0.2.0"
+# Loaded on first use, so that importing the package (as every command does first) is instant.
+_EXPORTS = {"Correspondence": "correspondence", "load_image": "images", "save_image": "images",
+            "METHODS": "matchers", "Matcher": "matchers", "load_matcher": "matchers"}
 
 __all__ = ["Correspondence", "Matcher", "METHODS", "load_matcher", "load_image", "save_image",
            "__version__"]
+
+
+def __getattr__(name: str):
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            return version("markeredit")   # nm_core ships in the markeredit distribution
+        except PackageNotFoundError:        # run from a checkout without installing
+            return "0.2.0"
+    if name in _EXPORTS:
+        return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module 'nm_core' has no attribute {name!r}")

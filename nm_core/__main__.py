@@ -1,5 +1,12 @@
 import sys
 
-from .cli import main
+from .entry import run
 
-sys.exit(main())
+
+def main() -> int:
+    """The ``nm_core`` command."""
+    return run("nm_core", "nm_core.cli")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -391,6 +391,47 @@ def test_a_signal_midway_removes_every_temporary_file(long_clip, tmp_path, comma
     assert list(tmp.rglob("*")) == []
 
 
+@pytest.mark.parametrize("command", ["insert-ad", "track"])
+def test_ctrl_c_at_any_moment_exits_130_in_one_line_or_the_run_lands_whole(clip, tmp_path, command):  # noqa: F811
+    """Ctrl-C swept over a whole run: while the modules load, mid-run, as the encoder flushes
+    and the outputs land. Each try either stops (130, one line, nothing left behind) or, when
+    the signal comes too late, finishes with every output in place. Never an abort (134) nor a
+    traceback."""
+    def start(out: Path) -> subprocess.Popen:
+        extra = (["insert-ad", "--ad", clip / "ad.png", "-o", out / "o.mp4"] if command == "insert-ad"
+                 else ["track", "-o", out / "o.json", "--report", out / "r.html", "--export", "ae", "--export", "nuke"])
+        args = [extra[0], clip / "clip.mp4", "--marker", clip / "marker.png", *extra[1:]]
+        return subprocess.Popen([sys.executable, "-m", "markeredit", *map(str, args), "--method", "sift-h",
+                                 "--quiet"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    t0 = time.time()
+    p = start(whole)
+    assert p.wait(timeout=300) == 0, p.stderr.read()
+    took, outputs = time.time() - t0, sorted(f.name for f in whole.iterdir())
+    stopped = 0
+    for k, at in enumerate([0.1, 0.15, 0.2, 0.3] + [share * took for share in (0.3, 0.6, 0.85, 0.95, 1.0, 1.1)]):
+        out = tmp_path / f"try{k}"
+        out.mkdir()
+        p = start(out)
+        time.sleep(max(at, 0.1))
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(timeout=300)
+        err = p.stderr.read()
+        if err.startswith("Fatal Python error: init_import_site"):
+            continue          # the interpreter itself was still starting: no program runs yet
+        assert "Traceback" not in err, (at, err)
+        if rc == 0:
+            assert sorted(f.name for f in out.iterdir()) == outputs and err == "", (at, err)
+        else:
+            assert rc == 130 and err.strip() == "markeredit: error: interrupted", (at, rc, err)
+            nothing_in(out)
+            stopped += 1
+    assert stopped >= 3, stopped
+
+
 # ---------------------------------------------------------------------------- training
 def test_train_refuses_no_steps_and_a_missing_checkpoint(tmp_path):
     for steps in (0, -3):

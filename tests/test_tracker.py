@@ -152,3 +152,31 @@ def test_the_tally_counts_what_a_user_must_check():
     assert (t.seen, t.refound, t.doubtful) == (4, 2, 1)
     # a marker that comes into view later was not lost before
     assert Tally.of([TrackState(0), TrackState(1), seen(2), seen(3)]).refound == 0
+
+
+def test_a_folding_print_s_corners_stay_on_the_surface_in_a_fast_pan():
+    """A bent marker's corners come from its map, where a fold makes them jump between frames;
+    after smoothing, the corners every output carries (track file, CSV, AE, Nuke) must still be
+    where the smoothed map (what insert-ad draws, what an STMap warps) puts the marker's corners."""
+    from nm_core.geometry import homography_map, map_corners
+
+    hm, wm = HW
+    yy, xx = np.mgrid[0:hm, 0:wm].astype(np.float32)
+    rng = np.random.default_rng(3)
+    states = []
+    for i in range(16):
+        src = np.float32([[-0.5, -0.5], [wm - 0.5, -0.5], [wm - 0.5, hm - 0.5], [-0.5, hm - 0.5]])
+        dst = src + [60 + 28 * i, 120] + rng.normal(0, 1.5, (4, 2))   # a fast pan, 28 px a frame
+        H = cv2.getPerspectiveTransform(src, dst.astype(np.float32)).astype(np.float64)
+        m = homography_map(H, hm, wm)
+        # a fold whose depth changes sharply from frame to frame
+        fold = rng.uniform(-25, 25) * (xx / wm) ** 2
+        m = (m + np.stack([0 * fold, fold], -1)).astype(np.float32)
+        states.append(TrackState(i, m, np.ones(HW, np.float32), H, visible=True, alpha=1.0,
+                                 mean_confidence=1.0, corners=map_corners(m, H)))
+    out = run(states)
+    moved = max(np.abs(o.map - s.map).max() for o, s in zip(out, states))
+    assert moved > 1.0                           # the smoothing did move the surface
+    for o in out:
+        gap = np.linalg.norm(o.corners - map_corners(o.map, o.homography), axis=1).max()
+        assert gap <= 2.0, (o.index, gap)

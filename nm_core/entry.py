@@ -1,0 +1,23 @@
+"""What the console commands start with: a Ctrl-C while they load gets the same one line and
+exit code as one while they run (``cli.dispatch`` handles it from then on)."""
+from __future__ import annotations
+
+import signal
+import sys
+from importlib import import_module
+
+INTERRUPTED = 130   # the shell's code for a process stopped by Ctrl-C (128 + SIGINT)
+
+
+def run(prog: str, module: str) -> int:
+    """Import ``module`` and return its ``main()``. The imports take a few hundred
+    milliseconds, in which a Ctrl-C would otherwise end in a traceback."""
+    try:
+        code = import_module(module).main()
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: error: interrupted\n")
+        return INTERRUPTED
+    # The command is over and has said how: a Ctrl-C while the interpreter shuts down must
+    # not turn a finished run into a silent kill.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return code
