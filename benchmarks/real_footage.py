@@ -28,8 +28,10 @@ share of frames below 0.8):
 - *spill*: footprint pixels more than ``SPILL_PX`` pixels outside the tracked outline of the
   surface (the border of the track's dense map, extrapolated to the marker's pixel edges);
   a frame with a footprint and no track is all spill;
-- *flicker*: RMS of the second difference over time of the edit's mean luma in the
-  occlusion-on output (a light estimate or a matte that wobbles shows here);
+- *flicker*: RMS of the second difference over time of the edit's mean colour (RGB) in the
+  occlusion-on output (a light estimate or a matte that wobbles shows here), and its ratio to
+  the same measure of the input frames over the same pixels (the frame's own flicker on the
+  marker beneath: a real change of light, the camera's exposure);
 - frames lost (the track did not see the surface) and frames per second (start-up included);
 - *alignment* of the track: per frame, the band correlation (``nm_core.metrics``) of the
   surface as cropped from frame 0 with the frame pulled back along the track's map (median and
@@ -88,7 +90,8 @@ class Series:
     survival: list = field(default_factory=list)
     spill: list = field(default_factory=list)
     footprint: list = field(default_factory=list)
-    luma: list = field(default_factory=list)
+    colour: list = field(default_factory=list)   # the output's mean RGB over the footprint
+    under: list = field(default_factory=list)    # the input's, over the same pixels
 
 
 def clip_config(path: Path, frame_hw: tuple[int, int]) -> Clip:
@@ -217,12 +220,14 @@ def measure(video: Path, off: Path, on: Path, masks: list[np.ndarray | None]) ->
         if n == 0:
             s.survival.append(np.nan)
             s.spill.append(0)
-            s.luma.append(np.nan)
+            s.colour.append(np.full(3, np.nan))
+            s.under.append(np.full(3, np.nan))
             continue
         s.survival.append(float((d_on[foot] * 2 >= d_off[foot]).mean()))
         mask = masks[i] if i < len(masks) else None
         s.spill.append(n if mask is None else int((foot & ~mask).sum()))
-        s.luma.append(float(b[foot].astype(np.float32).mean()))
+        s.colour.append(b[foot].astype(np.float64).mean(0))
+        s.under.append(f[foot].astype(np.float64).mean(0))
     return s
 
 
@@ -233,10 +238,11 @@ def summary(surv: np.ndarray) -> tuple[float, float, float]:
     return float(np.median(v)), float(np.percentile(v, 5)), float((v < 0.8).mean())
 
 
-def flicker(luma: list[float]) -> float:
-    v = np.array(luma, np.float64)
+def flicker(colours: list) -> float:
+    """RMS over frames and channels of the second temporal difference of mean colours ``(n, 3)``."""
+    v = np.array(colours, np.float64).reshape(-1, 3)
     d2 = v[2:] - 2 * v[1:-1] + v[:-2]
-    d2 = d2[np.isfinite(d2)]
+    d2 = d2[np.isfinite(d2).all(1)]
     return float(np.sqrt(np.mean(d2 ** 2))) if len(d2) else np.nan
 
 
@@ -316,9 +322,11 @@ def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: 
         cross = surv[crossed[:len(surv)] & np.isfinite(surv)]
         cross_txt = f"{np.median(cross):.3f}" if len(cross) else "-"
         lines.append(f"| {stem} | {cmd} | {med:.3f} | {p5:.3f} | {below:.3f} | {np.nanmin(free):.3f} | "
-                     f"{spilled} ({int(spill.max())} px) | {cross_txt} | {flicker(s.luma):.2f} | {lost} | "
+                     f"{spilled} ({int(spill.max())} px) | {cross_txt} | {flicker(s.colour):.2f} / {flicker(s.under):.2f} "
+                     f"({flicker(s.colour) / flicker(s.under):.2f}) | {lost} | "
                      f"{info.frames / runs['on']:.1f} | |")
-        result[cmd] = {"median": med, "p5": p5, "worst": float(np.nanmin(free)), "fps": info.frames / runs["on"]}
+        result[cmd] = {"median": med, "p5": p5, "worst": float(np.nanmin(free)), "fps": info.frames / runs["on"],
+                       "flicker_ratio": flicker(s.colour) / flicker(s.under)}
         order = np.argsort(np.nan_to_num(free, nan=2.0))
         picks = sorted(set(order[:4].tolist()) | set(np.argsort(-spill)[:1].tolist() if spilled else [])
                        | set(np.flatnonzero(crossed)[len(np.flatnonzero(crossed)) // 2:][:1].tolist()))
@@ -361,7 +369,7 @@ def main() -> None:
     print(f"method: {a.method or 'default'}; survival over frames where nothing crosses the edit; "
           f"spill: frames with footprint pixels more than {SPILL_PX:g} px outside the outline (most pixels)")
     print("| clip | command | survival median | 5th pct | share < 0.8 | worst | spill frames | "
-          "survival where crossed | flicker | frames lost | fps | track alignment median / 5th pct |")
+          "survival where crossed | flicker: insert / frame (ratio) | frames lost | fps | track alignment median / 5th pct |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(lines))
     print(f"per-frame values in {out / 'per_frame.csv'}; worst frames in {out}/*_worst.png")

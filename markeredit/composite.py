@@ -14,7 +14,7 @@ from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, 
                               sample_replicate)
 from nm_core.synth.photometric import motion_blur
 
-from .light import Light, estimate_light
+from .light import Light, LightMemory, estimate_light
 from .motionblur import MIN_LENGTH, Motion, Shutter, fitted_length
 from .occlusion import Blurs, Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
@@ -161,7 +161,8 @@ def _under_gain(roi: np.ndarray, seen: np.ndarray, mask: np.ndarray, sigma: floa
     return view, mask & ~(channel_max(np.abs(roi - view)) > PLAINLY_NOT_MARKER)
 
 
-def _light(roi: np.ndarray, seen: np.ndarray, covered: np.ndarray, clean: np.ndarray, sigma: float) -> Light:
+def _light(roi: np.ndarray, seen: np.ndarray, covered: np.ndarray, clean: np.ndarray, sigma: float,
+           memory: LightMemory | None = None) -> Light:
     """The light on the ``covered`` pixels ``(h, w)`` of ``roi``, read on those of them that are
     ``clean`` (not plainly something else) and, where the light is smooth, away from the rim
     of what is plainly something else (an occluder's soft edge is part occluder without being
@@ -170,13 +171,14 @@ def _light(roi: np.ndarray, seen: np.ndarray, covered: np.ndarray, clean: np.nda
     if sigma >= MARGIN_FROM:
         near = cv2.dilate((covered & ~clean).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
         lit = clean & ~near
-    return estimate_light(roi, seen, next((m for m in (lit, clean) if m.any()), covered), sigma)
+    return estimate_light(roi, seen, next((m for m in (lit, clean) if m.any()), covered), sigma, memory=memory)
 
 
 def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool = False,
               edge_px: float = 1.0, marker: np.ndarray | None = None, relight: bool = True,
               occlusion: OcclusionMatte | None = None, motion: Motion | None = None,
-              grain: bool = False, judge: Judge | None = None, shutter: Shutter | None = None) -> Composited:
+              grain: bool = False, judge: Judge | None = None, shutter: Shutter | None = None,
+              light_memory: LightMemory | None = None) -> Composited:
     """The frame with the layer drawn over the tracked marker, opacity ``state.alpha``.
 
     Minified layers are pre-filtered for their scale (no aliasing); the layer's boundary is
@@ -189,11 +191,14 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     camera's shutter, see ``motionblur.Shutter``; None: this frame alone); with ``grain``, the frame's
     noise, measured on the marker, is added to the layer; ``judge`` gives the matte a second
     opinion (see ``occlusion.Judge``): on every blob in frames blurred by ``CHECKED_BLUR`` or
-    more, else on those inside the surface.
+    more, else on those inside the surface; ``light_memory``: what the frames before chose for
+    the light (see ``light.LightMemory``; None: this frame alone).
     """
     if not state.visible or state.alpha <= 0:
         if occlusion is not None:
             occlusion.reset()
+        if light_memory is not None:
+            light_memory.reset()
         return Composited(frame)
     hm, wm = layer.alpha.shape
     pad = 4 + int(np.ceil(np.hypot(*motion.shift))) if motion is not None else 4
@@ -236,7 +241,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             # The gain alone finds what is plainly not the marker; the light, tone curve and
             # all, is then measured on the rest (and the matte against it).
             _, clean = _under_gain(roi, seen, covered, sigma)
-            light = _light(roi, seen, covered, clean, sigma)
+            light = _light(roi, seen, covered, clean, sigma, light_memory)
             expected = light(seen)
             surface = shows > 0.99
             beyond = bool((surface & ~covered).any())   # the layer covers part of the surface

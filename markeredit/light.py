@@ -2,7 +2,7 @@
 curve (the camera's response), measured against the marker as printed."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -44,15 +44,15 @@ def _bin_medians(values: np.ndarray, bounds: np.ndarray, use: np.ndarray) -> np.
     return out
 
 
-def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
-    """The camera's tone response, per channel a power law ``255 (v / 255) ** gamma`` as
-    ``(3, 256)`` lookup tables (the scale is the gain's business). A gain alone cannot say
+def tone_gammas(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """The camera's tone response, per channel the exponent of a power law
+    ``255 (v / 255) ** gamma`` (the scale is the gain's business), ``(3,)``, NaN for a channel
+    whose levels do not say (too few, or too narrow a range of them). A gain alone cannot say
     that a camera lifts the dark inks of a print more than its white paper (or that the
     marker is a grey scan of a coloured object); a curve can. One exponent per channel, fitted
     to the medians of 16 level bins (an occluder over part of the marker does not bend it),
     so that the curve cannot absorb the shading the gain is there for."""
-    levels = np.arange(256, dtype=np.float32)
-    lut = np.empty((3, 256), np.float32)
+    out = np.full(3, np.nan)
     for c in range(3):
         m, f = marker_roi[..., c][covered], frame_roi[..., c][covered]
         b = np.clip((m * (TONE_BINS / 256.0)).astype(np.int64), 0, TONE_BINS - 1)
@@ -65,13 +65,22 @@ def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarra
         x = _bin_medians(m[order], bounds, use)
         y = _bin_medians(f[order], bounds, use)
         good = (x >= 8) & (y >= 1)
-        gamma = 1.0
         if good.sum() >= 3 and np.ptp(np.log(x[good])) > 0.5:
             lx, ly, wt = np.log(x[good] / 255), np.log(y[good]), n[use][good].astype(np.float64)
             A = np.stack([lx, np.ones_like(lx)], 1) * np.sqrt(wt)[:, None]
-            gamma = float(np.clip(np.linalg.lstsq(A, ly * np.sqrt(wt), rcond=None)[0][0], 0.4, 2.5))
-        lut[c] = 255.0 * (levels / 255.0) ** gamma
-    return lut
+            out[c] = float(np.clip(np.linalg.lstsq(A, ly * np.sqrt(wt), rcond=None)[0][0], 0.4, 2.5))
+    return out
+
+
+def power_curves(gammas: np.ndarray) -> np.ndarray:
+    """``(3, 256)`` lookup tables of ``255 (v / 255) ** gamma`` for each channel's exponent."""
+    levels = np.arange(256, dtype=np.float64)
+    return (255.0 * (levels[None] / 255.0) ** np.asarray(gammas, np.float64)[:, None]).astype(np.float32)
+
+
+def tone_curve(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """``tone_gammas`` as ``(3, 256)`` lookup tables, linear where a channel does not say."""
+    return power_curves(np.nan_to_num(tone_gammas(frame_roi, marker_roi, covered), nan=1.0))
 
 
 def apply_tone(img: np.ndarray, lut: np.ndarray) -> np.ndarray:
@@ -102,18 +111,85 @@ class Light:
         return self.gain * (img if self.tone is None else apply_tone(img, self.tone))
 
 
+CURVE_MARGIN = 0.85  # the tone curve is taken where its error is below this share of the gain's alone
+SWITCH_AFTER = 3     # frames in a row another reading must hold before a video's light takes it
+GAMMA_STEP = 0.08    # a change of a channel's exponent from one frame to the next larger than this is a jump
+
+
+@dataclass
+class LightMemory:
+    """What the frames before chose for one surface's light: with a tone curve or without.
+
+    Where the two explain the frame about equally well, a choice made afresh each frame
+    flips between them, and the insert's colour with it (a street sign's red between 148 and
+    162 on alternate frames, the frame itself steady). A video's light therefore keeps its
+    model until the other wins clearly (the curve's error under ``CURVE_MARGIN`` of the gain's
+    alone, or the gain alone no worse than the curve) for ``SWITCH_AFTER`` frames in a row: a
+    real change of light passes within a few frames, a misreading in one frame never does."""
+
+    curved: bool | None = None
+    against: int = 0       # frames in a row the other model has won clearly
+    gammas: np.ndarray | None = None    # the tone curve's exponents the frames before settled on
+    jumps: np.ndarray = field(default_factory=lambda: np.zeros(3, int))   # frames in a row each jumped
+
+    def choose(self, ratio: float) -> bool:
+        """Whether this frame's light has the tone curve, given the curve's error over the
+        gain's alone (``ratio``)."""
+        if self.curved is None:
+            self.curved = ratio < CURVE_MARGIN
+            return self.curved
+        other = ratio >= 1.0 if self.curved else ratio < CURVE_MARGIN
+        self.against = self.against + 1 if other else 0
+        if self.against >= SWITCH_AFTER:
+            self.curved, self.against = not self.curved, 0
+        return self.curved
+
+    def _held(self, gammas: np.ndarray) -> np.ndarray:
+        """Which channels of this frame's exponents are not taken: unmeasured, or a jump that
+        has not yet lasted ``SWITCH_AFTER`` frames."""
+        if self.gammas is None:
+            return ~np.isfinite(gammas)
+        jump = np.abs(gammas - self.gammas) > GAMMA_STEP
+        return ~np.isfinite(gammas) | (jump & (self.jumps + 1 < SWITCH_AFTER))
+
+    def fill(self, gammas: np.ndarray) -> np.ndarray:
+        """This frame's exponents ``(3,)`` (NaN: not measured), as the light uses them: where a
+        channel is not measured (a print's red spans too few levels in some frames and not in
+        others), or jumps, the exponent the frames before settled on (1 where none has)."""
+        last = self.gammas if self.gammas is not None else np.ones(3)
+        return np.where(self._held(gammas), last, gammas)
+
+    def remember(self, gammas: np.ndarray) -> None:
+        """Settle this frame's measured exponents ``(3,)`` (after ``fill``)."""
+        held = self._held(gammas)
+        if self.gammas is None:
+            self.gammas = np.where(held, 1.0, gammas)
+            return
+        measured = np.isfinite(gammas)
+        jump = measured & (np.abs(gammas - self.gammas) > GAMMA_STEP)
+        self.jumps = np.where(jump, self.jumps + 1, 0)
+        self.gammas = np.where(held, self.gammas, gammas)
+        self.jumps[~held] = 0
+
+    def reset(self) -> None:
+        """Forget the choice (the surface was lost: the light may be another when it returns)."""
+        self.curved, self.against, self.gammas = None, 0, None
+        self.jumps = np.zeros(3, int)
+
+
 SAMPLES = 20_000     # pixels the tone curve and the model choice are read from
 REDUCED_FROM = 12.0  # a light smoother than this (sigma, px) has its curve chosen on a half-size copy
 
 
 def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
                    sigma: float, curve: bool | None = None, rounds: int = 2,
-                   margin: float = 0.85) -> Light:
+                   memory: LightMemory | None = None) -> Light:
     """Fit ``Light`` on the ``covered`` pixels: the smooth gain alone (a linear camera), and
     the gain with a tone curve (alternating the curve given the gain and the gain given the
     curve). With ``curve=None`` the curve is kept only if it explains the frame clearly better
-    (its median error on the marker's flat pixels below ``margin`` times the gain's alone);
-    True or False imposes it; the gain alone (``curve=False``) is always measured at full size.
+    (its median error on the marker's flat pixels below ``CURVE_MARGIN`` times the gain's
+    alone), or, with ``memory``, as the frames before chose (``LightMemory``); True or False
+    imposes it; the gain alone (``curve=False``) is always measured at full size.
 
     Where the light is smooth (``sigma`` of ``REDUCED_FROM`` or more), the tone curve and the
     model are chosen on a half-size copy of the pictures: it varies over ``sigma`` pixels, and
@@ -124,14 +200,14 @@ def estimate_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.nd
         h, w = covered.shape
         half = lambda x: cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         tone = _estimate(half(frame_roi), half(marker_roi), half(covered.astype(np.float32)) > 0.99,
-                         sigma / 2, curve, rounds, margin).tone
+                         sigma / 2, curve, rounds, memory).tone
         return Light(shading(frame_roi, marker_roi if tone is None else apply_tone(marker_roi, tone),
                              covered, sigma), tone)
-    return _estimate(frame_roi, marker_roi, covered, sigma, curve, rounds, margin)
+    return _estimate(frame_roi, marker_roi, covered, sigma, curve, rounds, memory)
 
 
 def _estimate(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float,
-              curve: bool | None, rounds: int, margin: float) -> Light:
+              curve: bool | None, rounds: int, memory: LightMemory | None) -> Light:
     frame_blur = covered_blur(frame_roi, covered, sigma)   # the same in every fit below
     linear = Light(shading(frame_roi, marker_roi, covered, sigma, frame_blur), None)
     if curve is False:
@@ -149,10 +225,14 @@ def _estimate(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray
     ok = np.ones(f_s.shape[:2], bool)
     gain = linear.gain
     for _ in range(rounds):
-        tone = tone_curve(f_s / np.maximum(gain[ys, xs][None], 1e-3), m_s, ok)
+        gammas = tone_gammas(f_s / np.maximum(gain[ys, xs][None], 1e-3), m_s, ok)
+        tone = power_curves(memory.fill(gammas) if memory is not None else np.nan_to_num(gammas, nan=1.0))
         gain = shading(frame_roi, apply_tone(marker_roi, tone), covered, sigma, frame_blur)
     curved = Light(gain, tone)
+    if memory is not None:
+        memory.remember(gammas)
     if curve:
         return curved
     err = lambda L: float(np.median(np.abs(f_s[0] - Light(L.gain[ys, xs], L.tone)(m_s[0]))))
-    return curved if err(curved) < margin * err(linear) else linear
+    ratio = err(curved) / max(err(linear), 1e-6)
+    return curved if (memory.choose(ratio) if memory is not None else ratio < CURVE_MARGIN) else linear

@@ -9,6 +9,7 @@ import numpy as np
 
 from .composite import Composited, Layer, composite
 from .debugview import debug_frame
+from .light import LightMemory
 from .motionblur import Shutter, marker_motion
 from .occlusion import OcclusionMatte, is_grey
 from .options import PASTE, RenderOptions
@@ -47,6 +48,7 @@ class Renderer:
         self.mattes = [OcclusionMatte(s.marker.shape[:2], grey=is_grey(s.marker), still=still)
                        if options.occlusion else None for s in self.surfaces]
         self.shutters = [Shutter() for _ in self.surfaces]   # the camera's, as each surface shows it
+        self.lights = [LightMemory() for _ in self.surfaces]   # each surface's choice of light model
         self.last: list[TrackState | None] = [None] * len(self.surfaces)
         self.tallies = [Tally() for _ in self.surfaces]   # what each surface's track did
         self.frames = 0
@@ -67,7 +69,7 @@ class Renderer:
             self.last[k] = s
             d = composite(out if stack else frame, surface.layer, s, opt.planar, marker=surface.marker, relight=opt.relight,
                           occlusion=self.mattes[k] if opt.occlusion else None, motion=motion, grain=opt.grain,
-                          judge=opt.judge, shutter=self.shutters[k])
+                          judge=opt.judge, shutter=self.shutters[k], light_memory=self.lights[k])
             out = d.frame
             drawn.append(d)
             if view is not None:
