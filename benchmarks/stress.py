@@ -163,12 +163,14 @@ def blob(s: Scene, t: float) -> np.ndarray:
 
 def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
     """Write ``video.mp4``, ``poster.png``, ``ad.png`` and the truth: ``twin.npy`` (frames with the
-    ad in place), ``mask.npy`` (poster pixels not covered), ``shown.npy`` (share in view)."""
+    ad in place), ``mask.npy`` (poster pixels not covered), ``occluded.npy`` (poster pixels the
+    occluder covers), ``shown.npy`` (share in view)."""
     folder.mkdir(parents=True, exist_ok=True)
     mh, mw = s.poster.shape[:2]
     adl = fit_ad(s.ad, mh, mw, "stretch").rgb
     twin = np.lib.format.open_memmap(folder / "twin.npy", "w+", np.uint8, (n, H, W, 3))
     masks = np.lib.format.open_memmap(folder / "mask.npy", "w+", np.bool_, (n, H, W))
+    covered = np.lib.format.open_memmap(folder / "occluded.npy", "w+", np.bool_, (n, H, W))
     shown = np.zeros(n)
     field = shading_field(np.random.default_rng(s.seed + 7), H, W, 0.3)
     writer = VideoWriter(folder / "video.mp4", W, H, FPS, crf=12)
@@ -196,11 +198,13 @@ def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
         writer.write(out[0])
         twin[i] = out[1]
         masks[i] = (alpha > 0.5) & (occ < 0.5)
+        covered[i] = (alpha > 0.5) & (occ >= 0.5)
         area = cv2.contourArea(marker_corners(pose(s, t), mh, mw).astype(np.float32))
         shown[i] = float((alpha > 0.5).sum()) / max(area, 1.0)
     writer.close()
     twin.flush()
     masks.flush()
+    covered.flush()
     np.save(folder / "shown.npy", np.minimum(shown, 1.0))
     nm_core.save_image(folder / "poster.png", s.poster)
     nm_core.save_image(folder / "ad.png", adl)

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from nm_core.correspondence import VISIBLE
+from nm_core.filters import guided_filter
 from nm_core.geometry import sample
 
 
@@ -57,6 +58,8 @@ class OcclusionConfig:
     join: int = 8           # frame pixels between a blob and a kept one that make it part of it
     unsure: float = 0.4     # track confidence below which the tolerance doubles (linearly from 1)
     confirm: float = 0.05   # share of a covered blob the judge must see hidden for it to stay
+    refine: int = 4         # frame pixels the matte's edge may move onto the frame's own edges (0: not)
+    refine_eps: float = 2e-3   # colour variance (in [0, 1] units) below which an edge is not one
 
 
 @dataclass(frozen=True)
@@ -380,6 +383,14 @@ class OcclusionMatte:
         core = fill_holes(core)
         keep = cv2.dilate(core, np.ones((5, 5), np.uint8)).astype(bool)
         m = np.maximum(np.where(keep, m, 0), core)
+        if cfg.refine and core.any():
+            # The evidence comes in blocks of the residual, not along the occluder's edge: near
+            # the edge, the matte is refitted to the frame's colours (guided filter), so that it
+            # follows the occluder's own outline; away from it nothing changes.
+            k = np.ones((2 * cfg.refine + 1, 2 * cfg.refine + 1), np.uint8)
+            band = (cv2.dilate(core, k) > 0) & (cv2.erode(core, k) == 0)
+            fitted = guided_filter(frame / 255.0, m.astype(np.float32), cfg.refine, cfg.refine_eps)
+            m = np.where(band, np.clip(fitted, 0, 1), m)
         m = (cv2.GaussianBlur(m.astype(np.float32), (0, 0), 0.8) * on).astype(np.float32)
         # Remember it per marker cell (mean over the frame pixels that fall in each cell).
         idx = (cy * self.grid[1] + cx)[on]

@@ -240,3 +240,30 @@ def test_a_print_lit_beyond_full_scale_is_white_not_covered():
     p = np.stack(np.meshgrid(np.arange(200), np.arange(160)), -1).astype(np.float32)
     matte = OcclusionMatte((160, 200), still=True)(frame, expected, p)
     assert float(matte.mean()) < 0.005
+
+
+def test_the_matte_s_edge_follows_the_occluder_s_own_outline():
+    """A disk over a poster whose colours it shares in places: the residual comes in blocks,
+    but the matte's edge is refitted to the frame's colours and lands on the disk's outline."""
+    import cv2
+
+    from markeredit.occlusion import OcclusionConfig, OcclusionMatte
+
+    marker = make_poster(np.random.default_rng(12), 160, 200).astype(np.float32)
+    disk = np.zeros((640, 800), np.uint8)
+    cv2.circle(disk, (420, 330), 170, 1, -1)       # drawn at 4x, area-averaged: anti-aliased
+    alpha = cv2.resize(disk.astype(np.float32), (200, 160), interpolation=cv2.INTER_AREA)
+    frame = marker * (1 - alpha[..., None]) + np.float32([200, 140, 110]) * alpha[..., None]
+    p = np.stack(np.meshgrid(np.arange(200), np.arange(160)), -1).astype(np.float32)
+    truth = alpha > 0.5
+    to_truth = cv2.distanceTransform((~(truth ^ cv2.erode(truth.view(np.uint8), np.ones((3, 3))).astype(bool)))
+                                     .astype(np.uint8), cv2.DIST_L2, 5)
+
+    def edge_error(cfg):
+        m = OcclusionMatte((160, 200), cfg, still=True)(frame, marker, p) > 0.5
+        edge = m & ~cv2.erode(m.view(np.uint8), np.ones((3, 3))).astype(bool)
+        return float(to_truth[edge].mean()), float((m & truth).sum() / (m | truth).sum())
+
+    (refined, iou), (raw, _) = edge_error(OcclusionConfig()), edge_error(OcclusionConfig(refine=0))
+    assert refined <= 0.75 and refined < raw and iou >= 0.97, (refined, raw, iou)
+

@@ -1,0 +1,116 @@
+"""The occlusion matte against the truth: IoU and boundary error on renders with occluders.
+
+    python benchmarks/matte_quality.py [--clips 8] [--frames 60] [--out data/matte_quality] [--method M]
+
+Renders ``--clips`` random clips of ``stress.py``'s dim-occluder condition (its seeds: a skin-
+coloured blob crossing a poster in falling light) and the video benchmark's occluded variant (a
+textured pole and a hand), runs ``markeredit track --export matte`` on each, and compares every
+frame's matte (covered where above 0.5) with the occluder's true footprint on the poster:
+
+- IoU, over the frames where the truth covers at least ``MIN_TRUE`` pixels;
+- boundary error: the mean distance (px) from each boundary pixel of the matte to the truth's
+  boundary and back, averaged both ways (the same frames);
+- false frames: frames where nothing covers the poster and the matte covers ``MIN_TRUE`` or more.
+
+Per clip the mean and the worst frame; over all clips the mean and the worst clip.
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import stress
+import video_benchmark as vb
+from nm_core.images import save_image
+from nm_core.synth.pool import ImagePool
+
+MIN_TRUE = 50      # pixels of occluder on the poster for a frame to be scored
+
+
+def boundary(mask: np.ndarray) -> np.ndarray:
+    """The pixels of ``mask`` ``(H, W)`` bool with a 4-neighbour outside it."""
+    m = mask.astype(np.uint8)
+    return m.astype(bool) & ~cv2.erode(m, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).astype(bool)
+
+
+def boundary_error(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Mean symmetric distance (px) between the boundaries of two masks."""
+    bp, bt = boundary(pred), boundary(truth)
+    if not bp.any() or not bt.any():
+        return float("inf")
+    to = lambda b: cv2.distanceTransform((~b).astype(np.uint8), cv2.DIST_L2, 5)
+    return 0.5 * (float(to(bt)[bp].mean()) + float(to(bp)[bt].mean()))
+
+
+def score(folder: Path, track: Path) -> dict:
+    truth = np.load(folder / "occluded.npy", mmap_mode="r")
+    ious, errs, false = [], [], 0
+    for i in range(len(truth)):
+        f = track.parent / f"{track.stem}_matte.{i + 1:04d}.png"   # numbered from 1, as compositing apps do
+        m = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        pred = (m.astype(np.float32) / 65535.0 > 0.5) if m is not None else np.zeros(truth.shape[1:], bool)
+        t = np.asarray(truth[i])
+        if t.sum() >= MIN_TRUE:
+            ious.append(float((pred & t).sum() / max((pred | t).sum(), 1)))
+            errs.append(boundary_error(pred, t))
+        elif pred.sum() >= MIN_TRUE:
+            false += 1
+    return {"iou": ious, "err": errs, "false": false}
+
+
+def done(folder: Path, frames: int) -> bool:
+    """Whether a clip of ``frames`` frames is fully rendered in ``folder`` (poster.png comes last)."""
+    return (folder / "poster.png").is_file() and len(np.load(folder / "occluded.npy", mmap_mode="r")) == frames
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--out", default="data/matte_quality")
+    ap.add_argument("--method", default=None, help="markeredit --method (default: the CLI's default)")
+    a = ap.parse_args()
+    out = Path(a.out)
+    pool = ImagePool("builtin:test")
+    folders = []
+    for k in range(a.clips):
+        d = out / f"dim-occluder{k}"
+        if not done(d, a.frames):
+            stress.render_clip("dim-occluder", stress.draw("dim-occluder", k, pool), a.frames, d)
+        folders.append(d)
+    d = out / "occluded"
+    if not done(d, a.frames):
+        poster, ad, backdrop, texture = vb.scene()
+        vb.render_pair(next(v for v in vb.VARIANTS if v.name == "occluded"), a.frames, d, poster, ad, backdrop, texture)
+        save_image(d / "poster.png", poster)
+    folders.append(d)
+    print("| clip | IoU mean | IoU worst frame | boundary error mean (px) | worst frame | false frames |")
+    print("|---|---|---|---|---|---|")
+    rows = []
+    for d in folders:
+        for old in d.glob("track_matte.*.png"):
+            old.unlink()
+        extra = ["--method", a.method] if a.method else []
+        r = subprocess.run([sys.executable, "-m", "markeredit", "track", str(d / "video.mp4"), "--marker",
+                            str(d / "poster.png"), "-o", str(d / "track.json"), "--export", "matte", "--quiet", "--overwrite",
+                            *extra], capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.exit(f"{d}: {r.stderr.strip()}")
+        s = score(d, d / "track.json")
+        rows.append(s)
+        print(f"| {d.name} | {np.mean(s['iou']):.3f} | {np.min(s['iou']):.3f} | {np.mean(s['err']):.2f} | "
+              f"{np.max(s['err']):.2f} | {s['false']} |", flush=True)
+    iou = [np.mean(s["iou"]) for s in rows]
+    err = [np.mean(s["err"]) for s in rows]
+    print(f"| all {len(rows)} clips | {np.mean(iou):.3f} (worst clip {np.min(iou):.3f}) | "
+          f"{np.min([np.min(s['iou']) for s in rows]):.3f} | {np.mean(err):.2f} (worst clip {np.max(err):.2f}) | "
+          f"{np.max([np.max(s['err']) for s in rows]):.2f} | {sum(s['false'] for s in rows)} |")
+
+
+if __name__ == "__main__":
+    main()
