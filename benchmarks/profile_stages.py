@@ -13,7 +13,9 @@ the muxing of sound.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
+import io
 import pstats
 import sys
 import tempfile
@@ -83,9 +85,10 @@ def main() -> None:
                 argv += ["--method", a.method] if a.method else []
                 prof = cProfile.Profile()
                 t0 = time.perf_counter()
-                prof.enable()
-                code = markeredit(argv)
-                prof.disable()
+                with contextlib.redirect_stdout(io.StringIO()):   # the command's summary line
+                    prof.enable()
+                    code = markeredit(argv)
+                    prof.disable()
                 wall = time.perf_counter() - t0
                 if code != 0:
                     sys.exit(f"{path.name}: {cmd} failed ({code})")
