@@ -8,7 +8,7 @@ import numpy as np
 
 from .correspondence import Correspondence
 from .geometry import apply_homography, homography_map, inside, is_plausible_homography, normalised_homography
-from .images import content_key
+from .images import content_key, remembered
 
 
 @dataclass(frozen=True)
@@ -149,7 +149,7 @@ class KeypointHomographyMatcher:
             self._norm = cv2.NORM_HAMMING
         else:
             raise ValueError(f"unknown detector {config.detector!r}")
-        self._cache_key, self._cache = None, None
+        self._marker_cache: dict = {}    # several markers can share one matcher
 
     def _features(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Keypoint positions ``(n, 2)`` in ``img``'s pixels and their descriptors. Pictures over
@@ -167,12 +167,8 @@ class KeypointHomographyMatcher:
         return pts, desc
 
     def _marker_features(self, marker: np.ndarray):
-        """Keypoints of the marker, cached: a video matches the same marker in every frame."""
-        key = content_key(marker)
-        if self._cache_key != key:
-            self._cache = self._features(marker)
-            self._cache_key = key
-        return self._cache
+        """Keypoints of the marker, cached: a video matches the same markers in every frame."""
+        return remembered(self._marker_cache, content_key(marker), lambda: self._features(marker))
 
     def estimate_homography(self, marker: np.ndarray, image: np.ndarray,
                             window: tuple[int, int, int, int] | None = None) -> np.ndarray | None:

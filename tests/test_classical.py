@@ -115,3 +115,21 @@ def test_guided_matching_recovers_matches_the_ratio_test_drops_on_a_repeat():
     far = rng.normal(size=(50, 32)).astype(np.float32)                   # unrelated descriptors there
     src, _ = guided_matches(k1, d1, k1 + [20, 10], far, k1 + [20, 10], 5.0, 0.8, second)
     assert len(src) == 0
+
+
+def test_two_markers_matched_in_turn_keep_their_keypoints():
+    """Several markers tracked through one video share a matcher: each marker's keypoints are
+    found once, not again every time the other marker was matched in between."""
+    from nm_core.synth.posters import make_poster
+
+    m = nm_core.load_matcher("sift-h")
+    a, b = (make_poster(np.random.default_rng(s), 120, 160) for s in (1, 2))
+    frame = np.zeros((240, 320, 3), np.uint8)
+    frame[20:140, 10:170], frame[100:220, 150:310] = a, b
+    calls = []
+    detect = m._features
+    m._features = lambda img: calls.append(img.shape) or detect(img)
+    for _ in range(3):
+        for marker in (a, b):
+            assert m.match(marker, frame).homography is not None
+    assert calls.count((120, 160, 3)) == 2, calls      # once per marker; the frame every time
