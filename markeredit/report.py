@@ -18,6 +18,7 @@ from nm_core.geometry import marker_corners
 from nm_core.outputs import atomic_output
 
 from .track import FrameTrack
+from .tracker import FULLY_SHOWN
 
 PLOT_DPI = 72                  # screen resolution: the page stays small and loads at once
 PLOT_WIDTH = 9.0               # inches (648 px)
@@ -161,6 +162,7 @@ def render_report(tracks: Sequence[Sequence[FrameTrack]], fps: float, frame_size
         rows.append(f"<tr><td>{e(name)}</td><td>{size[0]} x {size[1]}</td><td>{len(tr)}</td>"
                     f"<td>{visible.sum()} ({100 * visible.mean() if len(tr) else 0:.1f}%)</td>"
                     f"<td>{len(lost_spans(visible))}</td><td>{len(refound_frames(visible))}</td>"
+                    f"<td>{sum(c < FULLY_SHOWN for c in conf)}</td>"
                     f"<td>{np.mean(conf) if conf else 0:.3f}</td><td>{fastest}</td><td>{gap:.1f}</td></tr>")
         png = plot_track(tr, fps, None if coverage is None else coverage[k])
         plots.append(f"<h2>{e(name)}</h2><img alt=\"plots of {e(name)}\" src=\"{_uri(png)}\">")
@@ -170,7 +172,8 @@ def render_report(tracks: Sequence[Sequence[FrameTrack]], fps: float, frame_size
             f"<style>{STYLE}</style></head><body>\n<h1>{e(title)}</h1>\n"
             f"<p>{w} x {h} px at {fps:g} frames per second.</p>\n"
             "<table><tr><th>marker</th><th>size</th><th>frames</th><th>found</th><th>lost spans</th>"
-            "<th>found again</th><th>mean confidence</th><th>fastest corner (px/frame)</th>"
+            "<th>found again</th><th title=\"seen, but with a mean confidence under "
+            f"{FULLY_SHOWN:g}: an insert there is faded; check these frames\">doubtful</th><th>mean confidence</th><th>fastest corner (px/frame)</th>"
             "<th title=\"the corners measured on the outline against the homography's (and so an STMap's)\">"
             "corners off the homography (px, most)</th></tr>\n"
             + "\n".join(rows) + "</table>\n" + "\n".join(plots)

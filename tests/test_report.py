@@ -26,7 +26,8 @@ def _track(n: int = 150, seed: int = 0) -> list[FrameTrack]:
     for i in range(n):
         seen = i not in LOST
         c = base + 15 * np.sin(i / 15 + seed) + rng.normal(0, 0.2, (4, 2))
-        out.append(FrameTrack(i, i / FPS, seen, 0.85 if seen else 0.0, None, c.tolist() if seen else None))
+        conf = (0.6 if 100 <= i < 105 else 0.85) if seen else 0.0     # five doubtful frames
+        out.append(FrameTrack(i, i / FPS, seen, conf, None, c.tolist() if seen else None))
     return out
 
 
@@ -60,7 +61,7 @@ def test_report_is_one_small_page_with_no_external_reference(tmp_path):
         img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.shape[1] in (648, 320)
     assert "poster &lt;A&gt;" in page and "<A>" not in page
-    assert "<td>134 (89.3%)</td><td>2</td><td>2</td>" in page         # found, lost spans, found again
+    assert "<td>134 (89.3%)</td><td>2</td><td>2</td><td>5</td>" in page   # found, lost spans, found again, doubtful
 
 
 def test_an_existing_report_is_refused(tmp_path):
