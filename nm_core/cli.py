@@ -370,6 +370,7 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
     import signal
 
     from . import __version__
+    from .entry import INTERRUPTED, interrupted
     from .outputs import output_group
 
     add_global_flags(parser, prog, __version__)
@@ -388,14 +389,17 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
                 code = commands[args.command](args)
     except KeyboardInterrupt:
         log.error("interrupted", exc_info=verbose)
-        return 130
+        return INTERRUPTED
     except Terminated as e:
         log.error("terminated" if e.signum == signal.SIGTERM else "hung up (SIGHUP)", exc_info=verbose)
         return 128 + e.signum
-    except EXPECTED as e:
-        log.error(_message(e), exc_info=verbose)
-        return 1
     except Exception as e:
+        if interrupted():      # what a library made of the Ctrl-C (see ``entry.interrupted``)
+            log.error("interrupted", exc_info=verbose)
+            return INTERRUPTED
+        if isinstance(e, EXPECTED):
+            log.error(_message(e), exc_info=verbose)
+            return 1
         hint = "" if verbose else " (run with --verbose for the traceback)"
         log.error(f"internal error, {type(e).__name__}: {_message(e)}{hint}", exc_info=verbose)
         return 1

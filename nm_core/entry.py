@@ -8,13 +8,32 @@ from importlib import import_module
 
 INTERRUPTED = 130   # the shell's code for a process stopped by Ctrl-C (128 + SIGINT)
 
+_interrupted = False
+
+
+def _on_interrupt(signum, frame):
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
+def interrupted() -> bool:
+    """Whether Ctrl-C was pressed in this process. A library that catches the interrupt
+    midway and raises something else (numpy, when it comes while numpy loads, raises an
+    ImportError) still ends the command as interrupted."""
+    return _interrupted
+
 
 def run(prog: str, module: str) -> int:
     """Import ``module`` and return its ``main()``. The imports take a few hundred
     milliseconds, in which a Ctrl-C would otherwise end in a traceback."""
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:   # not where it is ignored
+        signal.signal(signal.SIGINT, _on_interrupt)
     try:
         code = import_module(module).main()
-    except KeyboardInterrupt:
+    except BaseException:
+        if not _interrupted:
+            raise
         sys.stderr.write(f"{prog}: error: interrupted\n")
         return INTERRUPTED
     # The command is over and has said how: a Ctrl-C while the interpreter shuts down must
