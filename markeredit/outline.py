@@ -22,6 +22,7 @@ import numpy as np
 from nm_core.geometry import sample
 
 STEP = 0.25      # frame px between the samples of a profile across the edge
+OFF_MAP = 2.0    # frame px: the most a corner any output carries lies from the map's (what is drawn)
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,7 @@ class OutlineConfig:
     min_points: int = 6        # located points per edge needed ...
     min_share: float = 0.6     # ... and this share of them on the fitted line
     max_rms: float = 0.2       # frame px: points scattered more than this do not make a line
-    max_move: float = 2.0      # frame px: a corner further than this from the map's (what is drawn) is not trusted
+    max_move: float = OFF_MAP  # frame px: a corner further than this from the map's is not trusted
 
 
 class Outline:

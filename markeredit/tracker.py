@@ -25,7 +25,7 @@ from nm_core.geometry import (apply_homography, homography_map, inside, is_homog
                               marker_corners)
 from nm_core.metrics import band_correlation
 
-from .outline import Outline
+from .outline import OFF_MAP, Outline
 from .warpmap import untangle
 
 
@@ -114,7 +114,20 @@ def _fit_centre(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
 
 SMOOTH_CHECKED = 0.25   # frame pixels: a smoothing that moves a corner further is checked ...
 SMOOTH_WORSE = 0.03     # ... and undone where it shows the marker worse by this (band correlation)
-CORNER_SLACK = 1.5      # frame pixels: the most a bent marker's smoothed corner strays from its map's
+CORNER_SLACK = 1.5      # frame pixels: the most a bent marker's smoothed bend strays from the frame's own
+
+
+def _clamp(v: np.ndarray, most: float) -> np.ndarray:
+    """Vectors ``(n, 2)`` shortened to at most ``most`` long."""
+    return v * np.minimum(1.0, most / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9))
+
+
+def _on_surface(corners: np.ndarray, m: np.ndarray | None, H: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """``corners`` ``(4, 2)`` moved to within ``OFF_MAP`` of the corners of the surface the map
+    ``m`` (None: the homography ``H``) draws."""
+    surface = map_corners(m, H) if m is not None else None
+    surface = marker_corners(H, *hw) if surface is None else surface
+    return surface + _clamp(corners - surface, OFF_MAP)
 
 
 class Smoother:
@@ -167,10 +180,10 @@ class Smoother:
         # frames, and a pin smoothed past that leaves the surface every other output draws.
         bends = np.stack([(w.corners - c if w.corners is not None else np.zeros((4, 2))).reshape(-1)
                           for w, c in zip(window[lo:hi + 1], corners[lo:hi + 1])])
-        change = _fit_centre(t, bends, self.degree).reshape(4, 2) - bends[i - lo].reshape(4, 2)
-        change *= np.minimum(1.0, CORNER_SLACK / np.maximum(np.linalg.norm(change, axis=1, keepdims=True), 1e-9))
+        change = _clamp(_fit_centre(t, bends, self.degree).reshape(4, 2) - bends[i - lo].reshape(4, 2), CORNER_SLACK)
         own = s.corners if s.corners is not None else raw
-        out = replace(s, homography=H / H[2, 2], map=m, corners=apply_homography(D, own) + change)
+        H = H / H[2, 2]
+        out = replace(s, homography=H, map=m, corners=_on_surface(apply_homography(D, own) + change, m, H, self.hw))
         checked = frame is not None and self.marker is not None \
             and float(np.linalg.norm(smooth - raw, axis=1).max()) > SMOOTH_CHECKED
         if checked and self._shows(s, frame) > self._shows(out, frame) + SMOOTH_WORSE:

@@ -259,8 +259,34 @@ class Terminated(BaseException):
         self.signum = signum
 
 
+_stopping = False
+
+
 def _on_signal(signum, frame):
+    global _stopping
+    if _stopping:
+        return      # already stopping: a second signal cutting into the cleanup aborts native code
+    _stopping = True
     raise Terminated(signum)
+
+
+STOPS = ("SIGINT", "SIGTERM", "SIGHUP")   # the signals that stop a command
+
+
+@contextlib.contextmanager
+def _signals_ignored():
+    """Ignore the stopping signals over the block, then restore their handlers: once a
+    command's work is done, one that comes while its outputs are renamed into place would
+    report a failure with every output in place."""
+    import signal
+
+    sigs = [getattr(signal, n) for n in STOPS]
+    old = [signal.signal(s, signal.SIG_IGN) for s in sigs]
+    try:
+        yield
+    finally:
+        for s, h in zip(sigs, old):
+            signal.signal(s, h)
 
 
 # Errors a user's input or environment causes: reported as one line. Anything else is a
@@ -377,33 +403,37 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
     args = parser.parse_args(argv)
     verbose = bool(getattr(args, "verbose", False)) or os.environ.get("MARKEREDIT_DEBUG", "") not in ("", "0")
     log = setup_logging(prog, verbose)
+    global _stopping
+    _stopping = False
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _on_signal)
     # What a command prints is held until its outputs have landed: a summary that cannot be
     # written (a closed pipe, a full device) must not take the finished outputs with it, and
     # no line may announce an output before it is in place.
     held = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(held):
-            with output_group():
-                code = commands[args.command](args)
-    except KeyboardInterrupt:
-        log.error("interrupted", exc_info=verbose)
-        return INTERRUPTED
-    except Terminated as e:
-        log.error("terminated" if e.signum == signal.SIGTERM else "hung up (SIGHUP)", exc_info=verbose)
-        return 128 + e.signum
-    except Exception as e:
-        if interrupted():      # what a library made of the Ctrl-C (see ``entry.interrupted``)
+    with contextlib.ExitStack() as landing:     # the stopping signals, ignored once the work is done
+        try:
+            with contextlib.redirect_stdout(held):
+                with output_group():
+                    code = commands[args.command](args)
+                    landing.enter_context(_signals_ignored())
+        except KeyboardInterrupt:
             log.error("interrupted", exc_info=verbose)
             return INTERRUPTED
-        if isinstance(e, EXPECTED):
-            log.error(_message(e), exc_info=verbose)
+        except Terminated as e:
+            log.error("terminated" if e.signum == signal.SIGTERM else "hung up (SIGHUP)", exc_info=verbose)
+            return 128 + e.signum
+        except Exception as e:
+            if interrupted():      # what a library made of the Ctrl-C (see ``entry.interrupted``)
+                log.error("interrupted", exc_info=verbose)
+                return INTERRUPTED
+            if isinstance(e, EXPECTED):
+                log.error(_message(e), exc_info=verbose)
+                return 1
+            hint = "" if verbose else " (run with --verbose for the traceback)"
+            log.error(f"internal error, {type(e).__name__}: {_message(e)}{hint}", exc_info=verbose)
             return 1
-        hint = "" if verbose else " (run with --verbose for the traceback)"
-        log.error(f"internal error, {type(e).__name__}: {_message(e)}{hint}", exc_info=verbose)
-        return 1
-    return _print_held(held.getvalue(), log, code)
+        return _print_held(held.getvalue(), log, code)
 
 
 def _print_held(text: str, log: logging.Logger, code: int) -> int:

@@ -13,6 +13,8 @@ _interrupted = False
 
 def _on_interrupt(signum, frame):
     global _interrupted
+    if _interrupted:
+        return      # already stopping: a second Ctrl-C cutting into the cleanup aborts native code
     _interrupted = True
     raise KeyboardInterrupt
 

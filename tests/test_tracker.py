@@ -172,11 +172,14 @@ def test_a_folding_print_s_corners_stay_on_the_surface_in_a_fast_pan():
         # a fold whose depth changes sharply from frame to frame
         fold = rng.uniform(-25, 25) * (xx / wm) ** 2
         m = (m + np.stack([0 * fold, fold], -1)).astype(np.float32)
+        # measured on the outline: up to 1.9 px from where the map puts them
+        off = rng.normal(0, 1, (4, 2))
+        off *= 1.9 / np.linalg.norm(off, axis=1, keepdims=True)
         states.append(TrackState(i, m, np.ones(HW, np.float32), H, visible=True, alpha=1.0,
-                                 mean_confidence=1.0, corners=map_corners(m, H)))
+                                 mean_confidence=1.0, corners=map_corners(m, H) + off))
     out = run(states)
     moved = max(np.abs(o.map - s.map).max() for o, s in zip(out, states))
     assert moved > 1.0                           # the smoothing did move the surface
     for o in out:
         gap = np.linalg.norm(o.corners - map_corners(o.map, o.homography), axis=1).max()
-        assert gap <= 2.0, (o.index, gap)
+        assert gap <= 2.0 + 1e-6, (o.index, gap)
