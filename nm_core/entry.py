@@ -32,13 +32,13 @@ def run(prog: str, module: str) -> int:
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:   # not where it is ignored
         signal.signal(signal.SIGINT, _on_interrupt)
     try:
-        code = import_module(module).main()
+        return import_module(module).main()
     except BaseException:
         if not _interrupted:
             raise
         sys.stderr.write(f"{prog}: error: interrupted\n")
         return INTERRUPTED
-    # The command is over and has said how: a Ctrl-C while the interpreter shuts down must
-    # not turn a finished run into a silent kill.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return code
+    finally:
+        # The command is over and has said how: a Ctrl-C while the interpreter shuts down
+        # (which restores the default handler) must not turn that into a silent kill.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

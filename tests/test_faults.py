@@ -393,10 +393,10 @@ def test_a_signal_midway_removes_every_temporary_file(long_clip, tmp_path, comma
 
 @pytest.mark.parametrize("command", ["insert-ad", "track"])
 def test_ctrl_c_at_any_moment_exits_130_in_one_line_or_the_run_lands_whole(clip, tmp_path, command):  # noqa: F811
-    """Ctrl-C swept over a whole run: while the modules load, mid-run, as the encoder flushes
-    and the outputs land. Each try either stops (130, one line, nothing left behind) or, when
-    the signal comes too late, finishes with every output in place. Never an abort (134) nor a
-    traceback."""
+    """Ctrl-C swept over a whole run, once or twice in a row: while the modules load, mid-run,
+    as the encoder flushes and the outputs land. Each try either stops (130, one line, nothing
+    left behind) or, when the signal comes too late, finishes with every output in place.
+    Never an abort (134) nor a traceback."""
     def start(out: Path) -> subprocess.Popen:
         extra = (["insert-ad", "--ad", clip / "ad.png", "-o", out / "o.mp4"] if command == "insert-ad"
                  else ["track", "-o", out / "o.json", "--report", out / "r.html", "--export", "ae", "--export", "nuke"])
@@ -418,6 +418,10 @@ def test_ctrl_c_at_any_moment_exits_130_in_one_line_or_the_run_lands_whole(clip,
         p = start(out)
         time.sleep(max(at, 0.1))
         p.send_signal(signal.SIGINT)
+        if k % 2:                     # pressed twice: the second must not cut into the cleanup
+            time.sleep(0.05)
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
         rc = p.wait(timeout=300)
         err = p.stderr.read()
         if err.startswith("Fatal Python error: init_import_site"):
