@@ -1,6 +1,8 @@
-"""MarkerNet's refinement pass on the CPU: the training forward pass, the inference path
-(``MarkerNet.refine``) and, where installed, the same graph exported to ONNX and run by
-OpenVINO or ONNX Runtime, in float32 and (OpenVINO) bfloat16.
+"""MarkerNet's refinement pass on the CPU, through each engine: torch and, where installed, ONNX.
+
+The training forward pass, the inference path (``MarkerNet.refine``) and, where installed, the
+same graph exported to ONNX and run by OpenVINO or ONNX Runtime, in float32 and (OpenVINO)
+bfloat16.
 
     python benchmarks/engine_speed.py [--pairs 4] [--repeats 6] [--threads 2]
 
@@ -21,12 +23,14 @@ import torch
 
 from nm_core.geometry import fit_homography, pixel_grid
 from nm_core.model.checkpoint import load_model
+from nm_core.model.config import ModelConfig
 from nm_core.model.network import MarkerEncoding
-from nm_core.neural import default_weights, pass_size, refinement_inputs, to_tensor
+from nm_core.neural import NeuralConfig, default_weights, pass_size, refinement_inputs, to_tensor
 from nm_core.synth import ImagePool, make_pair
 from nm_core.synth.flyingmarkers import WarpConfig, config_for
 
-PASSES = ((1.0, 8), (2.0, 4), (1.0, 4), (2.0, 2))   # the cold and the warm passes
+# the matcher's cold and warm passes: (grid scale, iterations)
+PASSES = tuple((p.scale, p.iters or ModelConfig().iters) for p in NeuralConfig().passes + NeuralConfig().warm_passes)
 INPUTS = ["image", "features", "hidden", "context", "init"]
 
 
@@ -70,9 +74,9 @@ def engines(graph: bytes, threads: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pairs", type=int, default=4)
-    ap.add_argument("--repeats", type=int, default=6)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--pairs", type=int, default=4, help="FlyingMarkers bent pairs to time on")
+    ap.add_argument("--repeats", type=int, default=6, help="runs of each pass, the median taken")
+    ap.add_argument("--threads", type=int, default=2, help="CPU threads for every engine")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     model, _ = load_model(default_weights())

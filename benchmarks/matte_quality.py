@@ -33,7 +33,7 @@ MIN_TRUE = 50      # pixels of occluder on the poster for a frame to be scored
 
 
 def boundary(mask: np.ndarray) -> np.ndarray:
-    """The pixels of ``mask`` ``(H, W)`` bool with a 4-neighbour outside it."""
+    """The pixels of ``mask`` ``(H, W)`` bool with a neighbour (of 8) outside it."""
     m = mask.astype(np.uint8)
     return m.astype(bool) & ~cv2.erode(m, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).astype(bool)
 
@@ -63,6 +63,12 @@ def score(folder: Path, track: Path) -> dict:
     return {"iou": ious, "err": errs, "false": false}
 
 
+def _f(stat, values: list, digits: int = 2) -> str:
+    """A statistic of the finite values, or "-" where there are none (no matte to measure)."""
+    v = [x for x in values if np.isfinite(x)]
+    return f"{stat(v):.{digits}f}" if v else "-"
+
+
 def done(folder: Path, frames: int) -> bool:
     """Whether a clip of ``frames`` frames is fully rendered in ``folder`` (poster.png comes last)."""
     return (folder / "poster.png").is_file() and len(np.load(folder / "occluded.npy", mmap_mode="r")) == frames
@@ -70,9 +76,9 @@ def done(folder: Path, frames: int) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clips", type=int, default=8)
-    ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--out", default="data/matte_quality")
+    ap.add_argument("--clips", type=int, default=8, help="random dim-occluder clips to render")
+    ap.add_argument("--frames", type=int, default=60, help="frames per clip")
+    ap.add_argument("--out", default="data/matte_quality", help="where the renders and mattes go")
     ap.add_argument("--method", default=None, help="markeredit --method (default: the CLI's default)")
     a = ap.parse_args()
     out = Path(a.out)
@@ -103,13 +109,13 @@ def main() -> None:
             sys.exit(f"{d}: {r.stderr.strip()}")
         s = score(d, d / "track.json")
         rows.append(s)
-        print(f"| {d.name} | {np.mean(s['iou']):.3f} | {np.min(s['iou']):.3f} | {np.mean(s['err']):.2f} | "
-              f"{np.max(s['err']):.2f} | {s['false']} |", flush=True)
-    iou = [np.mean(s["iou"]) for s in rows]
-    err = [np.mean(s["err"]) for s in rows]
-    print(f"| all {len(rows)} clips | {np.mean(iou):.3f} (worst clip {np.min(iou):.3f}) | "
-          f"{np.min([np.min(s['iou']) for s in rows]):.3f} | {np.mean(err):.2f} (worst clip {np.max(err):.2f}) | "
-          f"{np.max([np.max(s['err']) for s in rows]):.2f} | {sum(s['false'] for s in rows)} |")
+        print(f"| {d.name} | {_f(np.mean, s['iou'], 3)} | {_f(np.min, s['iou'], 3)} | {_f(np.mean, s['err'])} | "
+              f"{_f(np.max, s['err'])} | {s['false']} |", flush=True)
+    iou = [np.mean(s["iou"]) for s in rows if s["iou"]]
+    every = lambda key: [x for s in rows for x in s[key]]
+    print(f"| all {len(rows)} clips | {_f(np.mean, iou, 3)} (worst clip {_f(np.min, iou, 3)}) | "
+          f"{_f(np.min, every('iou'), 3)} | {_f(np.mean, every('err'))} (frames with a matte) | "
+          f"{_f(np.max, every('err'))} | {sum(s['false'] for s in rows)} |")
 
 
 if __name__ == "__main__":

@@ -56,8 +56,8 @@ def stage_times(stats: pstats.Stats) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="../shared/data/videos")
-    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--data", default="../shared/data/videos", help="a folder of test footage (*.mp4)")
+    ap.add_argument("--frames", type=int, default=60, help="the first N frames of each clip")
     ap.add_argument("--clips", default=None, help="comma-separated clip names (default: every .mp4)")
     ap.add_argument("--method", default=None, help="markeredit --method (default: the CLI's default)")
     a = ap.parse_args()

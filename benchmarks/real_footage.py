@@ -321,12 +321,13 @@ def run_clip(path: Path, out: Path, frames: int | None, method: str | None, ad: 
             rows.append([stem, cmd, i, s.footprint[i], f"{surv[i]:.4f}", s.spill[i], int(crossed[i]), ""])
         cross = surv[crossed[:len(surv)] & np.isfinite(surv)]
         cross_txt = f"{np.median(cross):.3f}" if len(cross) else "-"
+        fl, under = flicker(s.colour), flicker(s.under)
+        ratio = fl / under if under > 0 else float("nan")
         lines.append(f"| {stem} | {cmd} | {med:.3f} | {p5:.3f} | {below:.3f} | {np.nanmin(free):.3f} | "
-                     f"{spilled} ({int(spill.max())} px) | {cross_txt} | {flicker(s.colour):.2f} / {flicker(s.under):.2f} "
-                     f"({flicker(s.colour) / flicker(s.under):.2f}) | {lost} | "
+                     f"{spilled} ({int(spill.max())} px) | {cross_txt} | {fl:.2f} / {under:.2f} ({ratio:.2f}) | {lost} | "
                      f"{info.frames / runs['on']:.1f} | |")
         result[cmd] = {"median": med, "p5": p5, "worst": float(np.nanmin(free)), "fps": info.frames / runs["on"],
-                       "flicker_ratio": flicker(s.colour) / flicker(s.under)}
+                       "flicker_ratio": ratio}
         order = np.argsort(np.nan_to_num(free, nan=2.0))
         picks = sorted(set(order[:4].tolist()) | set(np.argsort(-spill)[:1].tolist() if spilled else [])
                        | set(np.flatnonzero(crossed)[len(np.flatnonzero(crossed)) // 2:][:1].tolist()))

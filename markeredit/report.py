@@ -174,7 +174,8 @@ def render_report(tracks: Sequence[Sequence[FrameTrack]], fps: float, frame_size
             "<table><tr><th>marker</th><th>size</th><th>frames</th><th>found</th><th>lost spans</th>"
             "<th>found again</th><th title=\"seen, but with a mean confidence under "
             f"{FULLY_SHOWN:g}: an insert there is faded; check these frames\">doubtful</th><th>mean confidence</th><th>fastest corner (px/frame)</th>"
-            "<th title=\"the corners measured on the outline against the homography's (and so an STMap's)\">"
+            "<th title=\"the corners against the homography's: large where the marker bends, as the corners "
+            "follow its map (and an STMap of the drawn frames does too)\">"
             "corners off the homography (px, most)</th></tr>\n"
             + "\n".join(rows) + "</table>\n" + "\n".join(plots)
             + (f"\n<h2>Worst frames</h2>\n{thumbs}" if thumbs else "") + "\n</body></html>\n")

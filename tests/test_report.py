@@ -26,7 +26,7 @@ def _track(n: int = 150, seed: int = 0) -> list[FrameTrack]:
     for i in range(n):
         seen = i not in LOST
         c = base + 15 * np.sin(i / 15 + seed) + rng.normal(0, 0.2, (4, 2))
-        conf = (0.6 if 100 <= i < 105 else 0.85) if seen else 0.0     # five doubtful frames
+        conf = (0.79 if 100 <= i < 105 else 0.8) if seen else 0.0     # five doubtful frames, just under
         out.append(FrameTrack(i, i / FPS, seen, conf, None, c.tolist() if seen else None))
     return out
 
