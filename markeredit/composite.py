@@ -194,11 +194,11 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
     more, else on those inside the surface; ``light_memory``: what the frames before chose for
     the light (see ``light.LightMemory``; None: this frame alone).
     """
-    if light_memory is not None and (not state.visible or state.reacquired):
-        light_memory.reset()       # found again (or lost): the light may be another now
     if not state.visible or state.alpha <= 0:
         if occlusion is not None:
             occlusion.reset()
+        if light_memory is not None:
+            light_memory.reset()   # lost: the light may be another when it is found again
         return Composited(frame)
     hm, wm = layer.alpha.shape
     pad = 4 + int(np.ceil(np.hypot(*motion.shift))) if motion is not None else 4
