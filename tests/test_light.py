@@ -99,3 +99,36 @@ def test_a_one_frame_misreading_of_the_curve_is_held_and_a_real_change_passes():
     assert used[4] == pytest.approx(0.8)          # the one-frame jump is not taken
     assert used[8:8 + SWITCH_AFTER - 1] == pytest.approx([0.8] * (SWITCH_AFTER - 1))
     assert used[8 + SWITCH_AFTER - 1:] == pytest.approx([0.5] * (5 - SWITCH_AFTER + 1))   # the change passes
+
+
+def test_a_video_s_renderer_remembers_each_surface_s_light_and_forgets_it_when_lost():
+    """The renderer keeps one light memory per surface: after a frame it holds that frame's
+    choice, and a frame where the marker is lost clears it."""
+    from markeredit.composite import Layer
+    from markeredit.options import RenderOptions
+    from markeredit.render import Renderer, Surface
+    from markeredit.tracker import TrackState
+    from nm_core.synth.posters import make_poster
+
+    marker = make_poster(np.random.default_rng(3), 120, 160)
+    frame = np.full((180, 220, 3), 40, np.uint8)
+    frame[30:150, 30:190] = (255 * (marker / 255.0) ** 0.7).astype(np.uint8)   # a lifted camera
+    H = np.array([[1.0, 0, 30], [0, 1.0, 30], [0, 0, 1]])
+    r = Renderer([Surface(marker, Layer(marker, np.ones((120, 160), np.float32)))], RenderOptions())
+    r.draw(frame, [TrackState(0, homography=H, visible=True, alpha=1.0, mean_confidence=1.0)])
+    assert r.lights[0].curved is True and r.lights[0].gammas is not None
+    r.draw(frame, [TrackState(1)])
+    assert r.lights[0].curved is None and r.lights[0].gammas is None
+
+
+def test_right_after_a_change_passes_a_one_frame_misreading_is_still_held():
+    from markeredit.light import SWITCH_AFTER, LightMemory
+
+    mem = LightMemory()
+    seq = [np.array([0.8, 1.0, 1.0])] * 3 + [np.array([0.5, 1.0, 1.0])] * SWITCH_AFTER + [np.array([0.8, 1.0, 1.0])]
+    used = []
+    for g in seq:
+        used.append(mem.fill(g)[0])
+        mem.remember(g)
+    assert used[3 + SWITCH_AFTER - 1] == pytest.approx(0.5)   # the change has passed ...
+    assert used[-1] == pytest.approx(0.5)                      # ... and a jump back at once is held
