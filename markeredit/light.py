@@ -165,11 +165,10 @@ class LightMemory:
         if self.gammas is None:
             self.gammas = np.where(held, 1.0, gammas)
             return
-        measured = np.isfinite(gammas)
-        jump = measured & (np.abs(gammas - self.gammas) > GAMMA_STEP)
-        self.jumps = np.where(jump, self.jumps + 1, 0)
+        # a held jump counts on; anything taken, or not measured, starts the count again
+        jump = np.isfinite(gammas) & (np.abs(gammas - self.gammas) > GAMMA_STEP)
+        self.jumps = np.where(jump & held, self.jumps + 1, 0)
         self.gammas = np.where(held, self.gammas, gammas)
-        self.jumps[~held] = 0
 
     def reset(self) -> None:
         """Forget the choice (the surface was lost: the light may be another when it returns)."""

@@ -270,17 +270,16 @@ def _on_signal(signum, frame):
     raise Terminated(signum)
 
 
-STOPS = ("SIGINT", "SIGTERM", "SIGHUP")   # the signals that stop a command
-
-
 @contextlib.contextmanager
 def _signals_ignored():
-    """Ignore the stopping signals over the block, then restore their handlers: once a
-    command's work is done, one that comes while its outputs are renamed into place would
-    report a failure with every output in place."""
+    """Ignore the stopping signals (those ``outputs`` holds) over the block, then restore their
+    handlers: once a command's work is done, one that comes while its outputs are renamed into
+    place would report a failure with every output in place."""
     import signal
 
-    sigs = [getattr(signal, n) for n in STOPS]
+    from .outputs import HELD
+
+    sigs = sorted(HELD)
     old = [signal.signal(s, signal.SIG_IGN) for s in sigs]
     try:
         yield
