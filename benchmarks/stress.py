@@ -58,6 +58,8 @@ SPILL_PX = 3               # frame pixels outside the poster that still count as
 SHOWN = 0.1                # share of the poster in the frame for it to count as in view
 DIFFERS = 30.0             # luma levels between poster and ad for a pixel to tell them apart
 SYNTHETIC = ("dim", "dim-occluder", "fast-folds")
+# also rendered for other benchmarks (keyframes.py), in full light: a flat poster, and one that bends
+RENDERED = (*SYNTHETIC, "planar", "bending")
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,7 @@ class Scene:
 
 
 def draw(condition: str, k: int, pool: ImagePool) -> Scene:
-    seed = SEED * 1000 + SYNTHETIC.index(condition) * 100 + k
+    seed = SEED * 1000 + RENDERED.index(condition) * 100 + k
     rng = np.random.default_rng(seed)
     mh, mw = int(rng.integers(240, 320)), int(rng.integers(300, 420))
     poster, idx = pool.marker(rng, mh, mw)
@@ -164,7 +166,8 @@ def blob(s: Scene, t: float) -> np.ndarray:
 def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
     """Write ``video.mp4``, ``poster.png``, ``ad.png`` and the truth: ``twin.npy`` (frames with the
     ad in place), ``mask.npy`` (poster pixels not covered), ``occluded.npy`` (poster pixels the
-    occluder covers), ``shown.npy`` (share in view)."""
+    occluder covers), ``shown.npy`` (share in view), ``corners.npy`` (the poster's outer
+    corners per frame ``(n, 4, 2)``: a fold leaves them where the pose puts them)."""
     folder.mkdir(parents=True, exist_ok=True)
     mh, mw = s.poster.shape[:2]
     adl = fit_ad(s.ad, mh, mw, "stretch").rgb
@@ -175,7 +178,9 @@ def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
     field = shading_field(np.random.default_rng(s.seed + 7), H, W, 0.3)
     writer = VideoWriter(folder / "video.mp4", W, H, FPS, crf=12)
     bh, bw = s.backdrop.shape[:2]
-    dim = condition != "fast-folds"
+    dim = condition in ("dim", "dim-occluder")
+    bent = condition in ("fast-folds", "bending")
+    corners = np.zeros((n, 4, 2))
     for i in range(n):
         t = i / max(n - 1, 1)
         x0 = int((bw - W) * (0.5 + s.pan[0] * np.sin(2 * np.pi * t + s.pan[1])))
@@ -187,7 +192,8 @@ def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
             a, b = (marker_corners(pose(s, t + dt * e), mh, mw) for e in (-0.5, 0.5))
             k = int(np.clip(np.ceil(np.abs(b - a).max() / 2), 5, 24))
             subs = [t + dt * (j / (k - 1) - 0.5) for j in range(k)]
-        warps = [Warp(pose(s, u), (mh, mw), fold(s, u) if condition == "fast-folds" else None, "tps") for u in subs]
+        warps = [Warp(pose(s, u), (mh, mw), fold(s, u) if bent else None, "tps") for u in subs]
+        corners[i] = marker_corners(pose(s, t), mh, mw)
         occ = blob(s, t) if condition == "dim-occluder" else np.zeros((H, W), np.float32)
         gain, level = light(s, t, field) if dim else (field ** 0.3, 1.0)
         out = []
@@ -205,6 +211,7 @@ def render_clip(condition: str, s: Scene, n: int, folder: Path) -> None:
     twin.flush()
     masks.flush()
     covered.flush()
+    np.save(folder / "corners.npy", corners)
     np.save(folder / "shown.npy", np.minimum(shown, 1.0))
     nm_core.save_image(folder / "poster.png", s.poster)
     nm_core.save_image(folder / "ad.png", adl)

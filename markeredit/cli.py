@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
+from dataclasses import dataclass
 
 from nm_core.cli import int_at_least, whole_number
 
@@ -16,6 +18,8 @@ EXAMPLES = """examples:
   markeredit insert-ad clip.mp4 --marker poster.png --ad my_ad.png -o out.mp4 --fit cover
   markeredit insert-ad clip.mp4 --marker a.png --ad a_ad.png --marker b.png --ad b_ad.png -o out.mp4
   markeredit propagate clip.mp4 --marker frame0_edited.png --keyframe 0 -o out.mp4
+  markeredit insert-ad clip.mp4 --corners 412,230,741,218,760,690,420,705 --keyframe 36 --ad my_ad.png -o out.mp4
+  markeredit track clip.mp4 --marker poster.png -o track.json --fix 120:410,228,738,216,757,688,418,703
   markeredit track clip.mp4 --marker poster.png -o track.json --export ae --export nuke --export stmap --report report.html
 """
 
@@ -29,6 +33,30 @@ def _region(text: str) -> tuple[int, int, int, int]:
         raise argparse.ArgumentTypeError(f"region must be x,y,w,h with x, y >= 0 and a width and "
                                          f"height of 1 or more, not {text!r}")
     return x, y, w, h
+
+
+def _corners(text: str):
+    from .anchors import parse_corners
+
+    try:
+        return parse_corners(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _size(text: str) -> tuple[int, int]:
+    from .anchors import MAX_SIDE, MIN_SIDE
+
+    w, sep, h = text.lower().partition("x")
+    if not sep or not w.strip().isdigit() or not h.strip().isdigit():
+        raise argparse.ArgumentTypeError(f"a size must be WxH in pixels, not {text!r}")
+    w, h = int(w), int(h)
+    if not (MIN_SIDE <= w <= MAX_SIDE and MIN_SIDE <= h <= MAX_SIDE):
+        raise argparse.ArgumentTypeError(f"each side must be {MIN_SIDE} to {MAX_SIDE} pixels, not {text!r}")
+    return w, h
+
+
+INLINE_FIX = re.compile(r"\s*\d+\s*:")   # --fix N:X1,Y1,... (else a file of fixes)
 
 
 def _crf(text: str) -> int:
@@ -67,6 +95,28 @@ def _export(p: argparse.ArgumentParser, beside: str) -> None:
                         "(occlusion matte sequence); repeat for several")
 
 
+def _fixes(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fix", action="append", default=[],
+                   help="N:X1,Y1,X2,Y2,X3,Y3,X4,Y4: the marker's true corners in frame N, where the track "
+                        "goes wrong; it re-anchors the track there and re-locks it for a few frames around "
+                        "(repeat it), or a .json or .csv file of fixes (docs/formats.md)")
+
+
+def _footage(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--corners", type=_corners, action="append",
+                   help="X1,Y1,X2,Y2,X3,Y3,X4,Y4: the marker's corners in the keyframe, top-left, top-right, "
+                        "bottom-right, bottom-left, in frame pixels: the marker is what the keyframe shows "
+                        "there, rectified (in place of --marker; repeat it for several)")
+    p.add_argument("--keyframe", type=int_at_least(0), default=0,
+                   help="the frame the track starts from, backward and forward (default 0)")
+    p.add_argument("--marker-size", type=_size, action="append",
+                   help="WxH of the marker taken from --corners (default: the lengths of the corners' "
+                        "sides); one per --corners")
+    p.add_argument("--marker-out", action="append",
+                   help="also save the marker taken from --corners as a picture; one per --corners")
+    _fixes(p)
+
+
 def _video_out(p: argparse.ArgumentParser) -> None:
     _debug(p)
     _export(p, "-o")
@@ -96,13 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
                               "         markeredit track clip.mp4 --marker a.png --marker b.png -o track.json\n"
                               "         markeredit track photo.jpg --marker cover.png -o track.json")
     t.add_argument("video", help="a video, or a photo")
-    t.add_argument("--marker", required=True, action="append",
-                   help="picture of the marker; repeat it to track several")
+    t.add_argument("--marker", action="append",
+                   help="picture of the marker; repeat it to track several (or --corners)")
     t.add_argument("-o", "--output", required=True, help="track file (.json)")
     t.add_argument("--csv", help="also write corner pins as CSV")
     t.add_argument("--maps", help="also write the dense maps (.npz) at a reduced stride")
     t.add_argument("--stride", type=int_at_least(1), default=8, help="marker pixels between saved map samples (default 8)")
     t.add_argument("--report", help="also write an HTML report of the track (plots, worst frames)")
+    _footage(t)
     _debug(t)
     _export(t, "the track file")
     _common(t)
@@ -111,12 +162,14 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="example: markeredit insert-ad clip.mp4 --marker poster.png --ad ad.png -o out.mp4\n"
                               "         markeredit insert-ad photo.jpg --marker cover.png --ad ad.png -o photo_ad.png")
     a.add_argument("video", help="a video, or a photo (image in, image out)")
-    a.add_argument("--marker", required=True, action="append",
-                   help="picture of the marker to replace; repeat --marker/--ad pairs for several")
+    a.add_argument("--marker", action="append",
+                   help="picture of the marker to replace; repeat --marker/--ad pairs for several (or "
+                        "--corners)")
     a.add_argument("--ad", required=True, action="append", help="picture to put in its place")
     a.add_argument("-o", "--output", required=True, help="output video (.mp4), or image for a photo")
     a.add_argument("--fit", default="stretch", choices=("stretch", "contain", "cover"),
                    help="when the aspect ratios differ: stretch (default), contain or cover")
+    _footage(a)
     _video_out(a)
     _common(a)
 
@@ -129,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--keyframe", type=int_at_least(0), default=0, help="the edited frame's index (default 0)")
     g.add_argument("--region", type=_region, action="append",
                    help="x,y,w,h of the surface to track (default: around the edit); one per --marker")
+    g.add_argument("--corners", type=_corners, action="append",
+                   help="X1,Y1,...,Y4: the corners of the surface the edit lives on in the keyframe, top-left, "
+                        "top-right, bottom-right, bottom-left (in place of --region); one per --marker")
+    _fixes(g)
     g.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     _video_out(g)
     _common(g)
@@ -157,8 +214,90 @@ def _matcher(a):
     return load_matcher(a.method, weights=a.weights, device=a.device)
 
 
+def _fix_files(a) -> list[str]:
+    return [f for f in getattr(a, "fix", None) or () if not INLINE_FIX.match(f)]
+
+
 def _inputs(a) -> tuple:
-    return (a.video, *a.marker, *(getattr(a, "ad", None) or ()), a.weights)
+    return (a.video, *(a.marker or ()), *(getattr(a, "ad", None) or ()), *_fix_files(a), a.weights)
+
+
+def _read_fixes(a) -> list:
+    """The --fix values as ``anchors.Anchor``s: inline, or read from their files."""
+    from .anchors import parse_fix, read_fixes
+
+    fixes = []
+    for text in a.fix:
+        if INLINE_FIX.match(text):
+            try:
+                fixes.append(parse_fix(text))
+            except ValueError as e:
+                raise ValueError(f"--fix {text}: {e}") from None
+        else:
+            fixes += read_fixes(text)
+    return fixes
+
+
+@dataclass(frozen=True)
+class Markers:
+    """What a command tracks: the marker pictures, their names, and where it is anchored
+    (``timeline.Keys``)."""
+
+    pictures: list
+    names: list[str]
+    keys: object
+    meta: dict
+
+
+def _one_each(a, option: str, values, per: str, count: int) -> None:
+    if values and len(values) != count:
+        raise ValueError(f"give one {option} per {per} ({count} {per[2:]}, {len(values)} {option})")
+
+
+def _markers(a, frames: int, image=None) -> Markers:
+    """The --marker pictures, or what the keyframe (the photo ``image``) shows inside each
+    --corners; the fixes; and what the track file records of them."""
+    from nm_core import load_image
+
+    from .anchors import check_fixes
+    from .pipeline import frame_at, markers_from_corners
+    from .timeline import Keys
+
+    if a.marker and a.corners:
+        raise ValueError("give the marker as --marker pictures or as --corners in the keyframe, not both")
+    if not a.marker and not a.corners:
+        raise ValueError("give the marker: --marker PICTURE, or --corners X1,Y1,...,Y4 (its corners in "
+                         "the --keyframe)")
+    if not a.keyframe < frames:
+        raise ValueError(f"{a.video}: keyframe {a.keyframe} is outside its {frames} frames")
+    if not a.corners and (a.marker_size or a.marker_out):
+        raise ValueError(f"{'--marker-size' if a.marker_size else '--marker-out'} is for a marker taken "
+                         "from --corners")
+    meta: dict = {}
+    if a.corners:
+        _one_each(a, "--marker-size", a.marker_size, "--corners", len(a.corners))
+        _one_each(a, "--marker-out", a.marker_out, "--corners", len(a.corners))
+        frame = image if image is not None else frame_at(a.video, a.keyframe)
+        try:
+            taken = markers_from_corners(frame, a.corners, a.marker_size or ())
+        except ValueError as e:
+            raise ValueError(f"{a.video}: --corners in frame {a.keyframe}: {e}") from None
+        pictures, placed = [t.marker for t in taken], [t.homography for t in taken]
+        names = a.marker_out or [f"corners {k + 1}" if len(a.corners) > 1 else "corners"
+                                 for k in range(len(a.corners))]
+        meta["corners"] = [c.tolist() for c in a.corners]
+    else:
+        pictures, placed, names = [load_image(m) for m in a.marker], [], list(a.marker)
+    fixes = check_fixes(_read_fixes(a), frames, a.video)
+    if fixes and len(pictures) > 1:
+        raise ValueError("--fix places one marker's corners: track one marker at a time to fix it")
+    if a.keyframe or a.corners:
+        meta["keyframe"] = a.keyframe
+    if fixes:
+        meta["fixes"] = [{"frame": f.index, "corners": f.corners.tolist()} for f in fixes]
+    hw = pictures[0].shape[:2]
+    keys = Keys.of(a.keyframe, placed, [{f.index: f.homography(hw) for f in fixes}] if fixes else [])
+    return Markers(pictures, names, keys, meta)
 
 
 # What each data output holds, and the suffixes that say so.
@@ -169,7 +308,7 @@ DATA_SUFFIXES = {"-o": ((".json",), "a track file (-o)"), "--csv": ((".csv",), "
 def _check_outputs(a, photo: bool, media=(), others=()):
     """Before any work: every output against the inputs and the others, its folder
     writable, and its suffix one what it receives (a picture, a video, a track file, CSV,
-    a map archive) can be written in."""
+    a map archive) can be written in. The --marker-out pictures are checked with them."""
     from nm_core.cli import check_device
     from nm_core.images import check_image_output
     from nm_core.matchers import uses_network
@@ -179,10 +318,14 @@ def _check_outputs(a, photo: bool, media=(), others=()):
 
     from .exports import check_exports
 
-    check_outputs([(o, "-o" if what == "output" else what) for o, what in (*media, *others)],
+    pictures = [(o, "--marker-out") for o in getattr(a, "marker_out", None) or ()]
+    check_outputs([(o, "-o" if what == "output" else what) for o, what in (*media, *others, *pictures)],
                   inputs=_inputs(a), overwrite=a.overwrite)
+    for o, what in pictures:
+        check_image_output(o, what)
     if a.export:
-        exported = check_exports(a.output, set(a.export), len(a.marker), inputs=_inputs(a), overwrite=a.overwrite)
+        count = len(a.marker or a.corners or ())
+        exported = check_exports(a.output, set(a.export), count, inputs=_inputs(a), overwrite=a.overwrite)
         clash = {str(p) for p in exported} & {str(o) for o, _ in (*media, *others) if o}
         if clash:
             raise ValueError(f"{sorted(clash)[0]}: is both an export and another output")
@@ -208,14 +351,15 @@ def _checks(t) -> str:
     return f" ({', '.join(said)})" if said else ""
 
 
-def _report(a, verb: str, tallies: list, frames: int, output: str) -> int:
+def _report(a, verb: str, tallies: list, frames: int, output: str, names: list[str] | None = None) -> int:
     """One line per marker; exit 3 (with a warning) when a marker was never found."""
-    many = len(a.marker) > 1
-    for name, t in zip(a.marker, tallies):
+    names = names or a.marker
+    many = len(names) > 1
+    for name, t in zip(names, tallies):
         who = f" {name}:" if many else ""
         print(f"{a.video}:{who} {verb} {t.seen} of {frames} {'frames' if frames != 1 else 'frame'}"
               f"{_checks(t)} -> {output}")
-    missing = [name for name, t in zip(a.marker, tallies) if t.seen == 0]
+    missing = [name for name, t in zip(names, tallies) if t.seen == 0]
     for name in missing:
         log.warning(f"the marker {name} was not found in {a.video}")
     return 3 if missing else 0
@@ -246,65 +390,79 @@ def cmd_track(a) -> int:
     from nm_core.images import is_image
 
     from .options import TrackFiles
-    from .pipeline import save_track, save_track_image
+    from .pipeline import landing_with, save_track, save_track_image
 
-    markers = [load_image(m) for m in a.marker]
     photo = is_image(a.video)
     if photo:
         image = load_image(a.video)
-        fps, (w, h) = 1.0, image.shape[1::-1]
+        fps, (w, h), frames = 1.0, image.shape[1::-1], 1
     else:
         from .video import probe
 
         info = probe(a.video)
-        fps, w, h = info.fps, info.width, info.height
+        image, fps, w, h, frames = None, info.fps, info.width, info.height, info.frames
     _check_outputs(a, photo, media=((a.debug, "--debug"),),
                    others=((a.output, "-o"), (a.csv, "--csv"), (a.maps, "--maps"), (a.report, "--report")))
+    m = _markers(a, frames, image)
     matcher = _matcher(a)
     meta = {"video": a.video, "method": matcher.name, "fps": fps, "size": [w, h],
             "convention": "pixel centres at integer coordinates, x right, y down; "
-                          "homography maps marker pixels to frame pixels"}
+                          "homography maps marker pixels to frame pixels", **m.meta}
     files = TrackFiles(a.output, csv=a.csv, maps=a.maps, stride=a.stride, debug=a.debug,
                        exports=_exports(a), report=a.report)
-    if photo:
-        r = save_track_image(image, markers, matcher, files, meta, names=a.marker, run=_run_options(a, (a.video, *a.marker)))
-    else:
-        r = save_track(a.video, markers, matcher, files, meta, names=a.marker, run=_run_options(a, tuple(a.marker)))
-    return _report(a, "marker visible in", r.tallies, r.frames, a.output)
+    inputs = (*(a.marker or ()), *_fix_files(a))
+    run = _run_options(a, (a.video, *inputs) if photo else inputs)
+    with landing_with(list(zip(a.marker_out or (), m.pictures)), run):
+        if photo:
+            r = save_track_image(image, m.pictures, matcher, files, meta, names=m.names, run=run,
+                                 placed=m.keys.placed)
+        else:
+            r = save_track(a.video, m.pictures, matcher, files, meta, names=m.names, run=run, keys=m.keys)
+    return _report(a, "marker visible in", r.tallies, r.frames, a.output, m.names)
 
 
 def cmd_insert_ad(a) -> int:
     from nm_core import load_image
     from nm_core.images import is_image
 
-    from .pipeline import insert_ad, save_insert_ad_image
+    from .pipeline import insert_ad, landing_with, save_insert_ad_image
     from .tracker import Tally
 
-    if len(a.marker) != len(a.ad):
-        raise ValueError(f"give one --ad per --marker ({len(a.marker)} markers, {len(a.ad)} ads)")
-    markers, ads = [load_image(m) for m in a.marker], [load_image(x) for x in a.ad]
+    count = len(a.marker or a.corners or ())
+    if count != len(a.ad):
+        raise ValueError(f"give one --ad per marker ({count} {'--corners' if a.corners else 'markers'}, "
+                         f"{len(a.ad)} ads)")
+    ads = [load_image(x) for x in a.ad]
     render = _render_options(a)
+    inputs = (*(a.marker or ()), *a.ad, *_fix_files(a))
     if is_image(a.video):  # a photo: image in, image out
         if a.export:
             raise ValueError(f"{a.video}: --export is for videos (a photo's placement: markeredit track "
                              f"{a.video} --marker ... --export ...)")
         photo = load_image(a.video)
         _check_outputs(a, True, media=((a.output, "output"), (a.debug, "--debug")))
-        r = save_insert_ad_image(photo, markers, ads, a.output, _matcher(a), fit=a.fit, render=render,
-                                 debug=a.debug, run=_run_options(a, (a.video, *a.marker, *a.ad)))
-        return _report(a, "ad inserted in", [Tally.of([s]) for s in r.states], 1, a.output)
+        m = _markers(a, 1, photo)
+        run = _run_options(a, (a.video, *inputs))
+        with landing_with(list(zip(a.marker_out or (), m.pictures)), run):
+            r = save_insert_ad_image(photo, m.pictures, ads, a.output, _matcher(a), fit=a.fit, render=render,
+                                     debug=a.debug, run=run, placed=m.keys.placed)
+        return _report(a, "ad inserted in", [Tally.of([s]) for s in r.states], 1, a.output, m.names)
     from .video import probe
 
-    probe(a.video)
+    info = probe(a.video)
     _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
-    r = insert_ad(a.video, markers, ads, a.output, _matcher(a), fit=a.fit, render=render, debug=a.debug,
-                  run=_run_options(a, (*a.marker, *a.ad)), exports=_exports(a))
-    return _report(a, "ad inserted in", r.tallies, r.frames, a.output)
+    m = _markers(a, info.frames)
+    run = _run_options(a, inputs)
+    with landing_with(list(zip(a.marker_out or (), m.pictures)), run):
+        r = insert_ad(a.video, m.pictures, ads, a.output, _matcher(a), fit=a.fit, render=render, debug=a.debug,
+                      run=run, exports=_exports(a), keys=m.keys)
+    return _report(a, "ad inserted in", r.tallies, r.frames, a.output, m.names)
 
 
 def cmd_propagate(a) -> int:
     from nm_core.images import is_image, load_layer
 
+    from .anchors import check_fixes
     from .edits import Edit
     from .pipeline import propagate
     from .video import probe
@@ -312,6 +470,11 @@ def cmd_propagate(a) -> int:
     if a.region and len(a.region) != len(a.marker):
         raise ValueError(f"give one --region per --marker, or none ({len(a.marker)} edits, "
                          f"{len(a.region)} regions)")
+    if a.corners and a.region:
+        raise ValueError("give the surfaces as --region boxes or as --corners, not both")
+    if a.corners and len(a.corners) != len(a.marker):
+        raise ValueError(f"give one --corners per --marker, or none ({len(a.marker)} edits, "
+                         f"{len(a.corners)} --corners)")
     if is_image(a.video):
         raise ValueError(f"{a.video}: propagate carries an edit through a video; this is a "
                          "picture (edit it directly)")
@@ -324,10 +487,19 @@ def cmd_propagate(a) -> int:
     if not a.keyframe < info.frames:
         raise ValueError(f"{a.video}: keyframe {a.keyframe} is outside its {info.frames} frames")
     _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
+    fixes = check_fixes(_read_fixes(a), info.frames, a.video)
+    if fixes and len(a.marker) > 1:
+        raise ValueError("--fix places one surface's corners: propagate one edit at a time to fix it")
+    if any(f.index == a.keyframe for f in fixes):
+        raise ValueError(f"--fix: frame {a.keyframe} is the keyframe, where the edit is drawn (give its surface "
+                         "with --corners)")
     regions = a.region or [None] * len(layers)
-    edits = [Edit(rgb, alpha, region, name) for (rgb, alpha), region, name in zip(layers, regions, a.marker)]
+    corners = a.corners or [None] * len(layers)
+    edits = [Edit(rgb, alpha, region, name, c)
+             for (rgb, alpha), region, name, c in zip(layers, regions, a.marker, corners)]
     r = propagate(a.video, edits, a.output, _matcher(a), keyframe=a.keyframe, render=_render_options(a),
-                  debug=a.debug, run=_run_options(a, tuple(a.marker)), exports=_exports(a))
+                  debug=a.debug, run=_run_options(a, (*a.marker, *_fix_files(a))), exports=_exports(a),
+                  fixes=[fixes] if fixes else ())
     return _report(a, "edit carried to", r.tallies, r.frames, a.output)
 
 

@@ -1,6 +1,7 @@
 """Edits drawn on a keyframe: what the user drew, and the surface around it that carries it."""
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -8,8 +9,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from nm_core.geometry import rectify
+
+from .anchors import marker_from_corners
 from .composite import Layer
 from .render import Surface
+
+log = logging.getLogger(__name__)
 
 EDIT_SEEN = 0.05   # a layer pixel this opaque or more is part of the edit
 
@@ -18,13 +24,15 @@ EDIT_SEEN = 0.05   # a layer pixel this opaque or more is part of the edit
 class Edit:
     """One edit: the edited keyframe ``rgb`` ``(H, W, 3)`` uint8 with ``alpha`` None (what
     changed is the edit), or an RGBA layer of the frame's size; ``region`` ``(x, y, w, h)``,
-    the surface it is tracked on (None: around the edit, ``default_region``); ``name`` (its
-    file) for the messages."""
+    the surface it is tracked on (None: around the edit, ``default_region``), or ``corners``
+    ``(4, 2)`` (top-left, top-right, bottom-right, bottom-left), the surface's outline in the
+    keyframe, rectified (``anchors.marker_from_corners``); ``name`` (its file) for the messages."""
 
     rgb: np.ndarray
     alpha: np.ndarray | None = None
     region: tuple[int, int, int, int] | None = None
     name: str | os.PathLike | None = None
+    corners: np.ndarray | None = None
 
 
 def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | None = None,
@@ -87,6 +95,11 @@ def edit_surfaces(edits: Sequence[Edit], key: np.ndarray) -> tuple[list[Surface]
         rgb, alpha = edit_layer(e.rgb, key, e.alpha, name=name)
         if not (alpha > EDIT_SEEN).any():
             raise ValueError(f"{name}: the edit's layer is transparent everywhere (nothing to propagate)")
+        if e.corners is not None:
+            surface, place = _on_corners(key, rgb, alpha, e.corners, name)
+            surfaces.append(surface)
+            places.append(place)
+            continue
         x, y, w, h = e.region or default_region(alpha)
         if w < 8 or h < 8 or x < 0 or y < 0 or x + w > W or y + h > H:
             raise ValueError(f"region {x},{y},{w},{h} is not inside the {W}x{H} frame")
@@ -94,3 +107,24 @@ def edit_surfaces(edits: Sequence[Edit], key: np.ndarray) -> tuple[list[Surface]
         surfaces.append(Surface(crop(key), Layer(crop(rgb), crop(alpha))))
         places.append(np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]))
     return surfaces, places
+
+
+CUT_WARNED = 0.02   # share of an edit outside its --corners that is worth a warning
+
+
+def _on_corners(key: np.ndarray, rgb: np.ndarray, alpha: np.ndarray, corners: np.ndarray,
+                name) -> tuple[Surface, np.ndarray]:
+    """The surface inside ``corners`` on the keyframe with the edit on it, both rectified, and
+    its marker->keyframe homography ``(3, 3)``."""
+    try:
+        taken = marker_from_corners(key, corners)
+    except ValueError as e:
+        raise ValueError(f"{name}: --corners: {e}") from None
+    hw = taken.marker.shape[:2]
+    layer = Layer(rectify(rgb, taken.homography, hw), rectify(alpha, taken.homography, hw))
+    inside_quad = cv2.fillConvexPoly(np.zeros(alpha.shape, np.uint8), np.round(corners).astype(np.int32), 1)
+    drawn = float(alpha.sum())
+    cut = float(alpha[inside_quad == 0].sum()) / max(drawn, 1e-9)
+    if cut > CUT_WARNED:
+        log.warning(f"{name}: {cut:.0%} of the edit lies outside --corners; it is cut at the surface's outline")
+    return Surface(taken.marker, layer), taken.homography

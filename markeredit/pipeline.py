@@ -20,9 +20,9 @@ from nm_core.correspondence import Matcher
 from nm_core.images import save_image
 from nm_core.outputs import atomic_output, output_group
 
+from .anchors import Anchor, Rectified, marker_from_corners
 from .composite import Layer, fit_ad
 from .debugview import debug_frame
-from .diskarray import DiskArray
 from .edits import Edit, edit_surfaces
 from .handoff import ReportData, export_frame, open_exports
 from .report import write_report
@@ -30,8 +30,39 @@ from .options import RenderOptions, TrackFiles, RunOptions
 from .render import Rendered, Renderer, Surface
 from .stages import pipelined
 from .track import FrameTrack, MapArchive, frame_record, tracks_to_csv, tracks_to_json
+from .timeline import ClipTracker, Keys, frames_before
 from .tracker import MarkerTracker, Tally, TrackerConfig, TrackState, track_many
 from .video import VideoError, VideoInfo, atomic_video, probe, read_frames
+
+
+def frame_at(video: str | os.PathLike, index: int) -> np.ndarray:
+    """Frame ``index`` of ``video`` ``(H, W, 3)`` uint8 RGB (decoding the frames before it)."""
+    # closed here, not when collected: an interrupt while the decoder stops must land
+    with contextlib.closing(read_frames(video)) as frames:
+        frame = next(itertools.islice(frames, index, None), None)
+    if frame is None:
+        raise VideoError(f"{video}: could not decode frame {index}")
+    return frame
+
+
+def markers_from_corners(frame: np.ndarray, quads: Sequence[np.ndarray],
+                         sizes: Sequence[tuple[int, int] | None] = ()) -> list[Rectified]:
+    """Markers taken from a frame ``(H, W, 3)``: what it shows inside each quadrilateral of
+    corners ``(4, 2)``, rectified (``anchors.marker_from_corners``; ``sizes``: each one's
+    ``(w, h)``, None or missing for the size its sides give)."""
+    sizes = list(sizes) + [None] * (len(quads) - len(sizes))
+    return [marker_from_corners(frame, q, sz) for q, sz in zip(quads, sizes)]
+
+
+@contextlib.contextmanager
+def landing_with(pictures: Sequence[tuple[str | os.PathLike, np.ndarray]], run: RunOptions = RunOptions()):
+    """A block whose outputs land together with these pictures (markers taken from corners,
+    say), or, if it fails, none of them."""
+    with output_group():
+        for path, picture in pictures:
+            with atomic_output(path, inputs=run.inputs, overwrite=run.overwrite) as t:
+                save_image(t, picture)
+        yield
 
 
 @dataclass(frozen=True)
@@ -86,11 +117,27 @@ def _trackers(markers: Sequence[np.ndarray], matcher: Matcher, fps: float, confi
     return [MarkerTracker(matcher, m, fps, config, shown=shown) for m in markers]
 
 
-def _tracking(trackers: list[MarkerTracker], config: TrackerConfig):
-    """The tracking step: frames in, ``(frame, [each marker's smoothed state])`` out."""
-    def track(frames: Iterator[np.ndarray]) -> Iterator[tuple[np.ndarray, list[TrackState]]]:
-        return track_many(((f, f) for f in frames), trackers, config)
-    return track
+def _check_keys(video, info: VideoInfo, keys: Keys) -> None:
+    if not 0 <= keys.keyframe < info.frames:
+        raise VideoError(f"{video}: keyframe {keys.keyframe} is outside its {info.frames} frames")
+    for fixes in keys.fixes:
+        for i in fixes:
+            if not 0 <= i < info.frames:
+                raise VideoError(f"{video}: the fix at frame {i} is outside its {info.frames} frames")
+
+
+def _clip(video, info: VideoInfo, markers: Sequence[np.ndarray], matcher: Matcher, config: TrackerConfig,
+          keys: Keys, folder: Path, stack: contextlib.ExitStack, bar: tqdm, shown: bool = False,
+          key: tuple | None = None) -> ClipTracker:
+    """The whole clip's tracker, its backward pass from the keyframe done (``bar`` counting
+    its frames): its ``step`` is the tracking step, frames in, ``(frame, [each marker's
+    smoothed state])`` out, in order. key: ``timeline.frames_before``'s answer, where the
+    caller has it already."""
+    clip = ClipTracker(markers, matcher, info.fps, folder, config, keys, shown=shown)
+    stack.callback(clip.close)
+    if keys.keyframe:
+        clip.backward(*(key or frames_before(video, keys.keyframe, folder, stack)), lambda: bar.update(1))
+    return clip
 
 
 def _write_rendered(items: Iterator[tuple[list[TrackState], Rendered]], out, dbg, ex, bar: tqdm,
@@ -126,13 +173,15 @@ def track_video(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher
 
 def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher: Matcher, files: TrackFiles,
                meta: dict, names: Sequence[str] | None = None, config: TrackerConfig = TrackerConfig(),
-               run: RunOptions = RunOptions()) -> RunSummary:
+               run: RunOptions = RunOptions(), keys: Keys = Keys()) -> RunSummary:
     """Track every marker through ``video`` and write ``files``: the track file (one track per
     marker) and, where asked, corner pins, the dense maps (``track.MapArchive``, kept on disk
     frame by frame so memory does not grow with the video), the debug view, the exports and
     the report. STMaps, mattes and the report measure each frame as insert-ad would draw it
-    (``_measuring``), so an STMap warps an ad exactly as insert-ad places it."""
+    (``_measuring``), so an STMap warps an ad exactly as insert-ad places it. keys: where the
+    track starts and what is placed by hand (``timeline.Keys``)."""
     info = probe(video)
+    _check_keys(video, info, keys)
     names = list(names or [f"marker {k}" for k in range(len(markers))])
     ins = (video, *run.inputs)
     tracks: list[list[FrameTrack]] = [[] for _ in markers]
@@ -144,10 +193,10 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher:
         maps = MapArchive(Path(tmp), [m.shape[:2] for m in markers], files.stride) if files.maps else None
         if maps is not None:
             stack.callback(maps.close)
-        bar = stack.enter_context(_bar(info, "track", run))
+        bar = stack.enter_context(_bar(info, "track", run, total=info.frames + keys.keyframe))
         measure = _measuring(markers, files, dbg is not None)
         report = ReportData([m.shape[:2] for m in markers]) if files.report else None
-        track = _tracking(_trackers(markers, matcher, info.fps, config), config)
+        track = _clip(video, info, markers, matcher, config, keys, Path(tmp), stack, bar).step
 
         def draw(items) -> Iterator[tuple[np.ndarray, list[TrackState], Rendered | None]]:
             for frame, states in items:
@@ -198,13 +247,21 @@ def _measuring(markers: Sequence[np.ndarray], files: TrackFiles, debug: bool, st
     return Renderer(surfaces, RenderOptions(), still=still, debug=debug or files.report is not None)
 
 
+def _photo_states(image: np.ndarray, markers: Sequence[np.ndarray], matcher: Matcher,
+                  placed: Sequence[np.ndarray | None]) -> list[TrackState]:
+    placed = list(placed) + [None] * (len(markers) - len(placed))
+    return [MarkerTracker(matcher, m, 1.0, placed={0: h} if h is not None else None).update(image)
+            for m, h in zip(markers, placed)]
+
+
 def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher: Matcher, files: TrackFiles,
                      meta: dict, names: Sequence[str] | None = None,
-                     run: RunOptions = RunOptions()) -> RunSummary:
+                     run: RunOptions = RunOptions(), placed: Sequence[np.ndarray | None] = ()) -> RunSummary:
     """track on one photo: the same files as ``save_track``, with one frame (the debug view a
-    picture). ``run.inputs`` should name the photo."""
+    picture). ``run.inputs`` should name the photo. placed: per marker, its marker->photo
+    homography where known (corners given), else None (found by matching)."""
     names = list(names or [f"marker {k}" for k in range(len(markers))])
-    states = [MarkerTracker(matcher, m, 1.0).update(image) for m in markers]
+    states = _photo_states(image, markers, matcher, placed)
     tracks = [[frame_record(s, 1.0, m.shape[:2])] for s, m in zip(states, markers)]
     measure = _measuring(markers, files, files.debug is not None, still=True)
     measured = measure.draw(image, states, stack=False) if measure is not None else None
@@ -251,22 +308,26 @@ def insert_ad(video: str | os.PathLike, markers: Sequence[np.ndarray], ads: Sequ
               output: str | os.PathLike, matcher: Matcher, fit: str = "stretch",
               render: RenderOptions = RenderOptions(), config: TrackerConfig = TrackerConfig(),
               run: RunOptions = RunOptions(), debug: str | os.PathLike | None = None,
-              exports: Sequence[str] = ()) -> RunSummary:
+              exports: Sequence[str] = (), keys: Keys = Keys()) -> RunSummary:
     """Replace each marker by its ad (``composite.fit_ad``'s ``fit``) in every frame where it
     is visible, markers and ads in pairs, each marker with its own tracker; other frames pass
     through untouched. The output keeps the size, rate, frame count and audio of the input.
     debug: also write the debug view (``debugview.debug_frame``) to this video. exports:
     formats for compositing apps (``exports.FORMATS``) of what was drawn, beside ``output``
-    and named after it."""
+    and named after it. keys: as ``save_track``'s."""
     surfaces = _ad_surfaces(markers, ads, fit)
     info = probe(video)
+    _check_keys(video, info, keys)
     ins = (video, *run.inputs)
-    track = _tracking(_trackers(markers, matcher, info.fps, _compositing(config)), config)
     renderer = Renderer(surfaces, render, debug=debug is not None)
-    with output_group(), atomic_video(output, info, inputs=ins, overwrite=run.overwrite, crf=run.crf) as out, \
-            _video_out(debug, info, ins, run) as dbg, _bar(info, "insert-ad", run) as bar, \
+    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack, \
+            output_group(), atomic_video(output, info, inputs=ins, overwrite=run.overwrite, crf=run.crf) as out, \
+            _video_out(debug, info, ins, run) as dbg, \
+            _bar(info, "insert-ad", run, total=info.frames + keys.keyframe) as bar, \
             open_exports(output, exports, info.fps, (info.height, info.width), markers, None, ins,
                          run.overwrite) as ex:
+        track = _clip(video, info, markers, matcher, _compositing(config), keys, Path(tmp), stack, bar).step
+
         def draw(items) -> Iterator[tuple[list[TrackState], Rendered]]:
             for frame, states in items:
                 yield states, renderer.draw(frame, states)
@@ -287,10 +348,11 @@ class PhotoResult:
 
 def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray],
                     matcher: Matcher, fit: str = "stretch", render: RenderOptions = RenderOptions(),
-                    debug: bool = False) -> PhotoResult:
-    """insert-ad on one photo (``render.motion_blur`` does not apply: one photo has no motion)."""
+                    debug: bool = False, placed: Sequence[np.ndarray | None] = ()) -> PhotoResult:
+    """insert-ad on one photo (``render.motion_blur`` does not apply: one photo has no motion).
+    placed: as ``save_track_image``'s."""
     surfaces = _ad_surfaces(markers, ads, fit)
-    states = [MarkerTracker(matcher, s.marker, 1.0).update(image) for s in surfaces]
+    states = _photo_states(image, markers, matcher, placed)
     r = Renderer(surfaces, render, still=True, debug=debug).draw(image, states)
     return PhotoResult(r.frame, states, r.view)
 
@@ -298,10 +360,11 @@ def insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Seque
 def save_insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: Sequence[np.ndarray],
                          output: str | os.PathLike, matcher: Matcher, fit: str = "stretch",
                          render: RenderOptions = RenderOptions(), debug: str | os.PathLike | None = None,
-                         run: RunOptions = RunOptions()) -> PhotoResult:
+                         run: RunOptions = RunOptions(), placed: Sequence[np.ndarray | None] = ()) -> PhotoResult:
     """insert-ad on one photo, written to ``output`` (and the debug view to ``debug``), both
-    landing together or neither. ``run.inputs`` should name the photo."""
-    r = insert_ad_image(image, markers, ads, matcher, fit, render, debug=debug is not None)
+    landing together or neither. ``run.inputs`` should name the photo. placed: as
+    ``save_track_image``'s."""
+    r = insert_ad_image(image, markers, ads, matcher, fit, render, debug=debug is not None, placed=placed)
     with output_group():
         with atomic_output(output, inputs=run.inputs, overwrite=run.overwrite) as t:
             save_image(t, r.image)
@@ -314,81 +377,42 @@ def save_insert_ad_image(image: np.ndarray, markers: Sequence[np.ndarray], ads: 
 def propagate(video: str | os.PathLike, edits: Sequence[Edit], output: str | os.PathLike, matcher: Matcher,
               keyframe: int = 0, render: RenderOptions = RenderOptions(), config: TrackerConfig = TrackerConfig(),
               run: RunOptions = RunOptions(), debug: str | os.PathLike | None = None,
-              exports: Sequence[str] = ()) -> RunSummary:
+              exports: Sequence[str] = (), fixes: Sequence[Sequence[Anchor]] = ()) -> RunSummary:
     """Carry edits drawn on frame ``keyframe`` to every other frame, following the surface.
 
-    Each edit is tracked on its own surface (``edits.Edit.region``). The edit darkens and
-    takes colour casts as the surface under it does, and stays behind what covers it, both
-    measured against the keyframe; on the keyframe itself it goes in exactly as drawn.
+    Each edit is tracked on its own surface (``edits.Edit.region`` or ``corners``). The edit
+    darkens and takes colour casts as the surface under it does, and stays behind what covers
+    it, both measured against the keyframe; on the keyframe itself it goes in exactly as drawn.
     Tracking runs backward from the keyframe, then forward from it while the output is
-    encoded in order. The frames before the keyframe and their maps are kept in temporary
-    files on disk, never in memory. exports: as insert-ad's, for each edit's surface.
+    encoded in order (``timeline.ClipTracker``). exports: as insert-ad's, for each edit's
+    surface. fixes: per edit, the surface's corners in frames the user corrected (the
+    corners of its ``region`` or ``corners`` there; ``timeline.Keys``).
     """
     info = probe(video)
-    if not 0 <= keyframe < info.frames:
-        raise VideoError(f"{video}: keyframe {keyframe} is outside its {info.frames} frames")
     if not edits:
         raise ValueError("give at least one edit")
+    _check_keys(video, info, Keys(keyframe, fixes=tuple({a.index: None for a in f} for f in fixes)))
     tracking = _compositing(config)
-    H, W = info.height, info.width
     ins = (video, *run.inputs)
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
-        before = stack.enter_context(DiskArray(Path(tmp) / "before.raw", (H, W, 3), np.uint8)) if keyframe else None
-        key = None
-        # closed here, not when collected: an interrupt while the decoder stops must land
-        with contextlib.closing(read_frames(video)) as frames:
-            for i, frame in enumerate(frames):
-                if i == keyframe:
-                    key = frame.copy()
-                    break
-                before[i] = frame
-        if key is None:
-            raise VideoError(f"{video}: could not decode frame {keyframe}")
+        bar = stack.enter_context(_bar(info, "propagate", run, total=info.frames + keyframe))
+        # the keyframe first, for the edits' surfaces: the backward pass needs their markers
+        key, before = frames_before(video, keyframe, Path(tmp), stack)
         surfaces, places = edit_surfaces(edits, key)
         markers = [s.marker for s in surfaces]
-        bar = stack.enter_context(_bar(info, "propagate", run, total=info.frames + keyframe))
-        # Backward: keyframe-1 .. 0, each state kept by its homography (in memory) and its
-        # dense map (on disk).
-        back: list[list[TrackState]] = [[] for _ in range(keyframe)]
-        dense = np.zeros((keyframe, len(markers)), bool)   # whether a state has a dense map
-        if keyframe:
-            maps = [stack.enter_context(DiskArray(Path(tmp) / f"maps{k}.raw", (*m.shape[:2], 2), np.float32))
-                    for k, m in enumerate(markers)]
-            trackers = _trackers(markers, matcher, info.fps, tracking, shown=True)
-            for t in trackers:
-                t.update(key)
-            for i, states in track_many(((i, before[i]) for i in range(keyframe - 1, -1, -1)), trackers, config):
-                for k, s in enumerate(states):
-                    dense[i, k] = s.map is not None
-                    if dense[i, k]:
-                        maps[k][i] = s.map
-                    back[i].append(TrackState(i, homography=s.homography, visible=s.visible, alpha=s.alpha,
-                                              mean_confidence=s.mean_confidence, reacquired=s.reacquired))
-                bar.update(1)
-
-        def stored(i: int) -> list[TrackState]:   # already smoothed in their own pass
-            return [replace(s, map=maps[k][i].copy() if dense[i, k] else None) for k, s in enumerate(back[i])]
-
-        # Forward, encoding every frame in order: the frames before the keyframe with their
-        # stored states, then the keyframe and on, tracked as they come.
-        tracked = _tracking(_trackers(markers, matcher, info.fps, tracking, shown=True), config)
+        keys = Keys(keyframe, tuple(places), tuple({a.index: a.homography(m.shape[:2]) for a in f}
+                                                   for f, m in zip(fixes, markers)))
+        track = _clip(video, info, markers, matcher, tracking, keys, Path(tmp), stack, bar, shown=True,
+                      key=(key, before)).step
         renderer = Renderer(surfaces, render, debug=debug is not None)
         with output_group(), atomic_video(output, info, inputs=ins, overwrite=run.overwrite, crf=run.crf) as out, \
                 _video_out(debug, info, ins, run) as dbg, \
-                open_exports(output, exports, info.fps, (H, W), markers, None, ins, run.overwrite) as ex:
-            def track(frames: Iterator[np.ndarray]) -> Iterator[tuple[np.ndarray, list[TrackState], bool]]:
-                """The frames before the keyframe with their stored states, then the keyframe
-                and on, tracked as they come; and whether each is the keyframe."""
-                for i, frame in enumerate(itertools.islice(frames, keyframe)):
-                    yield frame, stored(i), False
-                for j, (frame, states) in enumerate(tracked(frames)):
-                    yield frame, states, j == 0
-
+                open_exports(output, exports, info.fps, (info.height, info.width), markers, None, ins,
+                             run.overwrite) as ex:
             def draw(items) -> Iterator[tuple[list[TrackState], Rendered]]:
-                for frame, states, is_key in items:
-                    if is_key:
-                        states = [TrackState.placed(keyframe, h) for h in places]
-                    yield states, renderer.draw(frame, states, exact=is_key)
+                for i, (frame, states) in enumerate(items):
+                    # on the keyframe the edit goes in exactly as drawn
+                    yield states, renderer.draw(frame, states, exact=i == keyframe)
 
             _write_rendered(_staged(read_frames(video), [track, draw], run), out, dbg, ex, bar, markers, info.fps)
     return RunSummary(renderer.frames, renderer.tallies)

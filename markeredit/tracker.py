@@ -44,6 +44,7 @@ class TrackerConfig:
     fade_seconds: float = 0.2       # inserts fade in over this time after (re)acquisition
     smooth: bool = True
     remember_seconds: float = 1.0   # after a loss, the last seen map is where a search starts for this long
+    relock_frames: int = 12         # a fix re-anchors the track this many frames before and after it
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,8 @@ class TrackState:
     mean_confidence over the visible pixels; reacquired: whether the marker was not followed from
     the last frame here (found from scratch, or from the last frame it was seen in);
     corners ``(4, 2)``: the marker's outer corners in the frame (measured on its outline where
-    the frame shows it, see ``outline.py``; smoothed), or None (then the homography's).
+    the frame shows it, see ``outline.py``; smoothed), or None (then the homography's);
+    exact: a known placement (a keyframe's or a fix's corners), which smoothing keeps as it is.
     """
 
     index: int
@@ -67,12 +69,14 @@ class TrackState:
     mean_confidence: float = 0.0
     reacquired: bool = False
     corners: np.ndarray | None = None
+    exact: bool = False
 
     @staticmethod
     def placed(index: int, homography: np.ndarray) -> "TrackState":
         """The marker exactly where ``homography`` puts it, fully shown: a known placement,
-        not a tracked one (the keyframe of an edit)."""
-        return TrackState(index, homography=homography, visible=True, alpha=1.0, mean_confidence=1.0)
+        not a tracked one (an edit's keyframe, corners given by hand)."""
+        return TrackState(index, homography=homography / homography[2, 2], visible=True, alpha=1.0,
+                          mean_confidence=1.0, exact=True)
 
 
 @dataclass
@@ -155,7 +159,7 @@ class Smoother:
 
     def _smooth(self, i: int, window: list[TrackState], frame: np.ndarray | None) -> TrackState:
         s = window[i]
-        if not s.visible or self.radius == 0:
+        if not s.visible or self.radius == 0 or s.exact:
             return s
         hm, wm = self.hw
         corners = [marker_corners(w.homography, hm, wm) if w.visible else None for w in window]
@@ -233,12 +237,17 @@ class Smoother:
         return out
 
 
+def smoother(tracker: "MarkerTracker", config: "TrackerConfig") -> Smoother:
+    """The smoothing of one tracker's states, as ``config`` asks."""
+    r = config.smooth_radius if config.smooth else 0
+    return Smoother(tracker.marker.shape[:2], r, config.smooth_degree, tracker.marker)
+
+
 def track_many(items, trackers: list["MarkerTracker"], config: "TrackerConfig"):
     """Several markers through one stream: ``items`` yields ``(payload, frame)``; yields
     ``(payload, [smoothed state of each tracker])`` in order. All smoothers share the same
     fixed lag, so their outputs stay aligned frame by frame."""
-    r = config.smooth_radius if config.smooth else 0
-    sms = [Smoother(t.marker.shape[:2], r, config.smooth_degree, t.marker) for t in trackers]
+    sms = [smoother(t, config) for t in trackers]
 
     def aligned(outs):
         for got in zip(*outs):
@@ -253,16 +262,20 @@ class MarkerTracker:
     """Follow one marker through frames given in order (forward or backward)."""
 
     def __init__(self, matcher: Matcher, marker: np.ndarray, fps: float, config: TrackerConfig = TrackerConfig(),
-                 shown: bool = False):
+                 shown: bool = False, start: int = 0, step: int = 1,
+                 placed: dict[int, np.ndarray] | None = None):
         """shown: the marker is known to be in the first frame (a crop of it), so an insert
-        starts fully opaque instead of fading in."""
+        starts fully opaque instead of fading in. start, step: the first frame's index and
+        the next one's offset (-1: backward). placed: frame index -> the marker's known
+        marker->frame homography there, taken as it is, and followed on from."""
         self.matcher, self.marker, self.cfg = matcher, marker, config
         self.fps = fps
         self.warm = matcher.accepts_init
         self.prev: Correspondence | None = None
         self.last: tuple[int, Correspondence] | None = None   # the last frame seen, and its answer
         self.alpha = 1.0 if shown else 0.0
-        self.index = -1
+        self.index, self.step, self.first = start - step, step, True
+        self.placed = placed or {}
         self.outline = Outline(marker) if config.outline else None
 
     def _seen(self, c: Correspondence) -> tuple[bool, float]:
@@ -277,11 +290,20 @@ class MarkerTracker:
 
     def _recent(self) -> bool:
         """Whether the marker was last seen within ``remember_seconds``."""
-        return self.last is not None and self.index - self.last[0] <= self.cfg.remember_seconds * self.fps
+        return self.last is not None and abs(self.index - self.last[0]) <= self.cfg.remember_seconds * self.fps
+
+    def _place(self, H: np.ndarray) -> TrackState:
+        hm, wm = self.marker.shape[:2]
+        c = Correspondence(homography_map(H, hm, wm).astype(np.float32), np.ones((hm, wm), np.float32), H)
+        self.prev, self.last, self.alpha = c, (self.index, c), 1.0
+        return TrackState.placed(self.index, H)
 
     def update(self, frame: np.ndarray) -> TrackState:
         """Track the marker into the next frame."""
-        self.index += 1
+        self.index += self.step
+        first, self.first = self.first, False
+        if self.index in self.placed:
+            return self._place(self.placed[self.index])
         # re-acquisition: the marker was lost in the last frame, or the warm start failed
         reacquired, sure = self.prev is None, False
         if self.warm and self.prev is not None:
@@ -316,9 +338,9 @@ class MarkerTracker:
             corners = marker_corners(H, hm, wm)
         elif not planar and self.outline is not None:
             corners = self.outline.corners(frame, m, corners)
-        step = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
+        fade = 1.0 / max(self.cfg.fade_seconds * self.fps, 1.0)
         target = float(np.clip((mean - VISIBLE) / (FULLY_SHOWN - VISIBLE), 0.0, 1.0))
-        # the video's first frame starts at full strength: there is nothing to pop from
-        self.alpha = target if self.index == 0 else min(target, self.alpha + step)
+        # the first frame tracked starts at full strength: there is nothing to pop from
+        self.alpha = target if first else min(target, self.alpha + fade)
         return TrackState(self.index, m, c.confidence, H / H[2, 2], visible=True, alpha=self.alpha,
                           mean_confidence=mean, reacquired=reacquired, corners=corners)
