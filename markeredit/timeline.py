@@ -229,6 +229,36 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         return MarkerTracker(matcher, markers[k], fps, config, shown=True, start=f, step=step,
                              placed={f: fixes[k][f]})
 
+    carry: list[dict[int, np.ndarray]] = [{} for _ in markers]   # fix -> its correction, marker pixels
+
+    def correction(k: int, f: int, frame: np.ndarray) -> np.ndarray:
+        """Where the fix puts the marker's corners, in marker pixels, against where the frame
+        itself shows them, followed from the fix: the user's correction of what the image
+        says, carried into the re-locked frames around it so that they meet the fix
+        without a jump. ``(4, 2)`` offsets of the marker's outer corners."""
+        probe = MarkerTracker(matcher, markers[k], fps, config, shown=True, start=f)
+        probe.seed(fixes[k][f])
+        s = probe.update(frame)
+        hm, wm = markers[k].shape[:2]
+        outline = marker_corners(np.eye(3), hm, wm)
+        if not s.visible:
+            return np.zeros((4, 2))
+        return apply_homography(np.linalg.inv(s.homography), marker_corners(fixes[k][f], hm, wm)) - outline
+
+    def carried(k: int, f: int, s: TrackState, weight: float) -> TrackState:
+        """A re-locked state moved by ``weight`` of fix f's correction."""
+        if not s.visible or weight <= 0 or not np.abs(carry[k][f]).max() > 1e-6:
+            return s
+        hm, wm = markers[k].shape[:2]
+        outline = marker_corners(np.eye(3), hm, wm)
+        now = apply_homography(s.homography, outline)
+        to = apply_homography(s.homography, outline + weight * carry[k][f])
+        D = cv2.getPerspectiveTransform(now.astype(np.float32), to.astype(np.float32))
+        H = D @ s.homography
+        corners = apply_homography(D, s.corners) if s.corners is not None else None
+        return replace(s, homography=H / H[2, 2], corners=corners,
+                       map=None if s.map is None else apply_homography(D, s.map).astype(np.float32))
+
     def finish(k: int) -> None:
         if running[k] is not None:
             for j, s in running[k][2].flush():
@@ -260,9 +290,9 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
                 continue
             picks = [((1 - wf) * (1 - wb), b)]
             if wf > 0:
-                picks.append((wf, fwd[k].pop(j)))
+                picks.append((wf, carried(k, p, fwd[k].pop(j), wf)))
             if wb > 0:
-                picks.append((wb, bwd[k].pop(j)))
+                picks.append((wb, carried(k, n, bwd[k].pop(j), wb)))
             out.append(_blend(picks, b, markers[k].shape[:2]))
         return out
 
@@ -271,6 +301,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         for k in range(len(markers)):
             if i in fixes[k]:
                 finish(k)
+                carry[k][i] = correction(k, i, frame)
                 # backward from the fix, over the frames waiting here, never past the last fix
                 p = fix_before(k, i - 1)
                 stop = max(i - W + 1, p + 1 if p is not None else 0)

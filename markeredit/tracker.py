@@ -293,10 +293,15 @@ class MarkerTracker:
         return self.last is not None and abs(self.index - self.last[0]) <= self.cfg.remember_seconds * self.fps
 
     def _place(self, H: np.ndarray) -> TrackState:
+        self.seed(H)
+        return TrackState.placed(self.index, H)
+
+    def seed(self, H: np.ndarray) -> None:
+        """Follow on from the known placement ``H`` ``(3, 3)`` of the marker in the frame just
+        before the next one, as if it had been tracked there."""
         hm, wm = self.marker.shape[:2]
         c = Correspondence(homography_map(H, hm, wm).astype(np.float32), np.ones((hm, wm), np.float32), H)
         self.prev, self.last, self.alpha = c, (self.index, c), 1.0
-        return TrackState.placed(self.index, H)
 
     def update(self, frame: np.ndarray) -> TrackState:
         """Track the marker into the next frame."""

@@ -33,3 +33,22 @@ def assert_clean_error(r: subprocess.CompletedProcess, *words: str) -> None:
     assert len(err.splitlines()) == 1, err
     for w in words:
         assert w in err, err
+
+
+def film(picture, background, H, supersample: int = 4):
+    """``picture`` ``(h, w, 3)`` uint8 filmed over ``background`` ``(H, W, 3)`` at the
+    marker->frame homography ``H``, as a camera would: rendered ``supersample`` times finer
+    and area-averaged, so its edges are anti-aliased."""
+    import cv2
+    import numpy as np
+
+    from nm_core.geometry import scale_matrix
+
+    h, w = background.shape[:2]
+    big = (w * supersample, h * supersample)
+    Hs = scale_matrix(supersample, supersample) @ H
+    warped = cv2.warpPerspective(picture, Hs, big, flags=cv2.INTER_LINEAR).astype(np.float32)
+    cover = cv2.warpPerspective(np.ones(picture.shape[:2], np.float32), Hs, big)
+    warped = cv2.resize(warped, (w, h), interpolation=cv2.INTER_AREA)
+    a = cv2.resize(cover, (w, h), interpolation=cv2.INTER_AREA)[..., None]
+    return np.clip(background * (1 - a) + warped + 0.5, 0, 255).astype(np.uint8)
