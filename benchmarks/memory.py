@@ -1,5 +1,6 @@
 """Peak memory of markeredit commands on a short and a long 720p video: streaming means it
-must not grow with the length.
+must not grow with the length, from frame 0 or from a keyframe in the middle (half the video
+then goes through the backward pass, kept on disk).
 
     python benchmarks/memory.py [--frames 100,1000] [--method orb-h]
 
@@ -61,8 +62,8 @@ def main() -> None:
     me = [sys.executable, "-m", "markeredit"]
     common = ["--method", a.method, "--overwrite", "--quiet"]
     print(f"peak RSS (MB), {W}x{H}, method {a.method}")
-    print("| frames | track | insert-ad | propagate |")
-    print("|---|---|---|---|")
+    print("| frames | track | insert-ad | track from the middle | insert-ad from the middle | propagate from the middle |")
+    print("|---|---|---|---|---|---|")
     for n in (int(v) for v in a.frames.split(",")):
         v = out / f"clip_{n}.mp4"
         make_video(v, n, poster)
@@ -70,11 +71,14 @@ def main() -> None:
         t = peak_mb(me + ["track", str(v), "--marker", str(out / "poster.png"), "-o", str(out / "t.json")] + common)
         i = peak_mb(me + ["insert-ad", str(v), "--marker", str(out / "poster.png"), "--ad", str(out / "ad.png"),
                           "-o", str(out / "i.mp4")] + common)
-        # keyframe in the middle: half the video goes through the backward pass
+        mid = ["--keyframe", str(n // 2)]
+        tm = peak_mb(me + ["track", str(v), "--marker", str(out / "poster.png"), "-o", str(out / "t.json")] + mid + common)
+        im = peak_mb(me + ["insert-ad", str(v), "--marker", str(out / "poster.png"), "--ad", str(out / "ad.png"),
+                           "-o", str(out / "i.mp4")] + mid + common)
         subprocess.run([sys.executable, "-c", f"import imageio.v3 as i; import nm_core, cv2; f=i.imread('{v}', index={n // 2}).copy(); "
                                 f"cv2.circle(f, (640, 360), 30, (255, 0, 0), -1); nm_core.save_image('{key}', f)"], check=True)
         p = peak_mb(me + ["propagate", str(v), "--marker", str(key), "--keyframe", str(n // 2), "-o", str(out / "p.mp4")] + common)
-        print(f"| {n} | {t:.0f} | {i:.0f} | {p:.0f} |")
+        print(f"| {n} | {t:.0f} | {i:.0f} | {tm:.0f} | {im:.0f} | {p:.0f} |")
 
 
 if __name__ == "__main__":

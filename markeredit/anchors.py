@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import numpy as np
 
 from nm_core.geometry import marker_corners, rectify
 
+INLINE_FIX = re.compile(r"\s*\d+\s*:")   # "N:X1,Y1,..." (else the name of a file of fixes)
 MIN_SIDE = 8          # marker pixels: the smallest side a marker taken from corners may have
 MAX_SIDE = 4096       # ... and the largest
 
@@ -118,6 +120,26 @@ def read_fixes(path: str | os.PathLike) -> list[Anchor]:
             raise ValueError(f"{p}: {where}: {e}") from None
     if not fixes:
         raise ValueError(f"{p}: holds no fixes")
+    return fixes
+
+
+def fix_files(values: list[str]) -> list[str]:
+    """The files among fixes given as text (``fixes_from``)."""
+    return [v for v in values if not INLINE_FIX.match(v)]
+
+
+def fixes_from(values: list[str]) -> list[Anchor]:
+    """Fixes given as text, each ``"N:X1,Y1,...,Y4"`` or the name of a file of them
+    (``read_fixes``)."""
+    fixes = []
+    for text in values:
+        if INLINE_FIX.match(text):
+            try:
+                fixes.append(parse_fix(text))
+            except ValueError as e:
+                raise ValueError(f"--fix {text}: {e}") from None
+        else:
+            fixes += read_fixes(text)
     return fixes
 
 

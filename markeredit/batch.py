@@ -37,14 +37,16 @@ COMMANDS = ("track", "insert-ad", "propagate")
 # Every column a row may have. ``marker``, ``ad`` and ``region`` take several values (``;``
 # between them in CSV, a list in JSONL); ``args`` holds any other options of the command, as
 # typed on a command line.
-COLUMNS = ("command", "video", "output", "marker", "ad", "fit", "keyframe", "region", "method", "args")
+COLUMNS = ("command", "video", "output", "marker", "ad", "fit", "keyframe", "region", "method", "args", "corners",
+           "fix")
 ALWAYS = ("command", "video", "output")
-REQUIRED = {"track": ("video", "output", "marker"), "insert-ad": ("video", "output", "marker", "ad"),
+REQUIRED = {"track": ("video", "output"), "insert-ad": ("video", "output", "ad"),
             "propagate": ("video", "output", "marker")}
-LISTS = ("marker", "ad", "region")
+MARKER_FROM = {"track": ("marker", "corners"), "insert-ad": ("marker", "corners")}   # one of these
+LISTS = ("marker", "ad", "region", "corners", "fix")
 LIST_SEPARATOR = ";"
 OPTIONS = {"marker": "--marker", "ad": "--ad", "fit": "--fit", "keyframe": "--keyframe", "region": "--region",
-           "method": "--method"}
+           "method": "--method", "corners": "--corners", "fix": "--fix"}
 SUFFIXES = (".csv", ".jsonl")
 ENGINES = ("local", "dask")
 
@@ -192,7 +194,7 @@ def _check_columns(path: Path, row: int, names) -> None:
 def _values(where: str, name: str, value) -> list[str]:
     """A column's values as strings: ``;``-separated text, or (JSONL) a list; a region may
     also be four whole numbers, and a list of those."""
-    if name == "region" and _box(value):
+    if (name == "region" and _box(value)) or (name == "corners" and _quad(value)):
         value = [value]
     if isinstance(value, str):
         items = value.split(LIST_SEPARATOR) if name in LISTS else [value]
@@ -207,6 +209,8 @@ def _values(where: str, name: str, value) -> list[str]:
     for item in items:
         if name == "region" and _box(item):
             item = ",".join(map(str, item))
+        elif name == "corners" and _quad(item):
+            item = ",".join(str(v) for xy in item for v in xy)
         if not isinstance(item, str):
             raise BatchError(f"{where}: {name} must be text or a list of text, not {json.dumps(value)}")
         if item.strip():
@@ -217,6 +221,12 @@ def _values(where: str, name: str, value) -> list[str]:
 def _box(value) -> bool:
     """A region given as JSON numbers: [x, y, w, h]."""
     return isinstance(value, list) and len(value) == 4 and all(type(v) is int for v in value)
+
+
+def _quad(value) -> bool:
+    """Corners given as JSON numbers: [[x, y], [x, y], [x, y], [x, y]]."""
+    return isinstance(value, list) and len(value) == 4 and all(
+        isinstance(xy, list) and len(xy) == 2 and all(type(v) in (int, float) for v in xy) for xy in value)
 
 
 def _args(where: str, value) -> list[str]:
@@ -242,6 +252,9 @@ def _argv(where: str, values: dict) -> tuple[str, list[str]]:
     for need in REQUIRED[command]:
         if values.get(need) in (None, "", []):
             raise BatchError(f"{where}: missing {need!r} ({command} needs {', '.join(REQUIRED[command])})")
+    either = MARKER_FROM.get(command, ())
+    if either and all(values.get(k) in (None, "", []) for k in either):
+        raise BatchError(f"{where}: missing 'marker' ({command} needs a marker or its corners)")
     video, output = (_values(where, k, values[k]) for k in ("video", "output"))
     if not video or not output:
         raise BatchError(f"{where}: missing {'video' if not video else 'output'!r}")
@@ -280,12 +293,15 @@ def _files(a: Namespace, base: Path) -> tuple[list[tuple[str, Path]], list[Path]
     from .exports import export_paths
 
     at = lambda p: (base / p).resolve()
-    inputs = [("video", a.video), *(("marker", m) for m in a.marker),
-              *(("ad", x) for x in getattr(a, "ad", None) or ()), ("--weights", a.weights)]
+    from .anchors import fix_files
+
+    inputs = [("video", a.video), *(("marker", m) for m in a.marker or ()),
+              *(("ad", x) for x in getattr(a, "ad", None) or ()), ("--weights", a.weights),
+              *(("--fix", f) for f in fix_files(a.fix))]
     outputs = [getattr(a, k, None) for k in ("output", "csv", "maps", "report", "debug")]
-    outs = [at(o) for o in outputs if o]
+    outs = [at(o) for o in [*outputs, *(getattr(a, "marker_out", None) or ())] if o]
     if a.export:
-        outs += [at(p) for p in export_paths(a.output, set(a.export), len(a.marker))]
+        outs += [at(p) for p in export_paths(a.output, set(a.export), len(a.marker or a.corners or ()))]
     return [(what, at(p)) for what, p in inputs if p], outs
 
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import sys
 from dataclasses import dataclass
 
@@ -54,9 +53,6 @@ def _size(text: str) -> tuple[int, int]:
     if not (MIN_SIDE <= w <= MAX_SIDE and MIN_SIDE <= h <= MAX_SIDE):
         raise argparse.ArgumentTypeError(f"each side must be {MIN_SIDE} to {MAX_SIDE} pixels, not {text!r}")
     return w, h
-
-
-INLINE_FIX = re.compile(r"\s*\d+\s*:")   # --fix N:X1,Y1,... (else a file of fixes)
 
 
 def _crf(text: str) -> int:
@@ -215,27 +211,13 @@ def _matcher(a):
 
 
 def _fix_files(a) -> list[str]:
-    return [f for f in getattr(a, "fix", None) or () if not INLINE_FIX.match(f)]
+    from .anchors import fix_files
+
+    return fix_files(getattr(a, "fix", None) or [])
 
 
 def _inputs(a) -> tuple:
     return (a.video, *(a.marker or ()), *(getattr(a, "ad", None) or ()), *_fix_files(a), a.weights)
-
-
-def _read_fixes(a) -> list:
-    """The --fix values as ``anchors.Anchor``s: inline, or read from their files."""
-    from .anchors import parse_fix, read_fixes
-
-    fixes = []
-    for text in a.fix:
-        if INLINE_FIX.match(text):
-            try:
-                fixes.append(parse_fix(text))
-            except ValueError as e:
-                raise ValueError(f"--fix {text}: {e}") from None
-        else:
-            fixes += read_fixes(text)
-    return fixes
 
 
 @dataclass(frozen=True)
@@ -259,7 +241,7 @@ def _markers(a, frames: int, image=None) -> Markers:
     --corners; the fixes; and what the track file records of them."""
     from nm_core import load_image
 
-    from .anchors import check_fixes
+    from .anchors import check_fixes, fixes_from
     from .pipeline import frame_at, markers_from_corners
     from .timeline import Keys
 
@@ -288,7 +270,7 @@ def _markers(a, frames: int, image=None) -> Markers:
         meta["corners"] = [c.tolist() for c in a.corners]
     else:
         pictures, placed, names = [load_image(m) for m in a.marker], [], list(a.marker)
-    fixes = check_fixes(_read_fixes(a), frames, a.video)
+    fixes = check_fixes(fixes_from(a.fix), frames, a.video)
     if fixes and len(pictures) > 1:
         raise ValueError("--fix places one marker's corners: track one marker at a time to fix it")
     if a.keyframe or a.corners:
@@ -430,7 +412,8 @@ def cmd_insert_ad(a) -> int:
 
     count = len(a.marker or a.corners or ())
     if count != len(a.ad):
-        raise ValueError(f"give one --ad per marker ({count} {'--corners' if a.corners else 'markers'}, "
+        per = "--corners" if a.corners else "--marker"
+        raise ValueError(f"give one --ad per {per} ({count} {'--corners' if a.corners else 'markers'}, "
                          f"{len(a.ad)} ads)")
     ads = [load_image(x) for x in a.ad]
     render = _render_options(a)
@@ -462,7 +445,7 @@ def cmd_insert_ad(a) -> int:
 def cmd_propagate(a) -> int:
     from nm_core.images import is_image, load_layer
 
-    from .anchors import check_fixes
+    from .anchors import check_fixes, fixes_from
     from .edits import Edit
     from .pipeline import propagate
     from .video import probe
@@ -487,7 +470,7 @@ def cmd_propagate(a) -> int:
     if not a.keyframe < info.frames:
         raise ValueError(f"{a.video}: keyframe {a.keyframe} is outside its {info.frames} frames")
     _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
-    fixes = check_fixes(_read_fixes(a), info.frames, a.video)
+    fixes = check_fixes(fixes_from(a.fix), info.frames, a.video)
     if fixes and len(a.marker) > 1:
         raise ValueError("--fix places one surface's corners: propagate one edit at a time to fix it")
     if any(f.index == a.keyframe for f in fixes):

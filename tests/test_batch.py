@@ -74,7 +74,7 @@ def jobs(media, broken: bool = True) -> list[dict]:
 
 
 OUTPUTS = ("a.json", "a.csv", "a_ad.mp4", "b_ad.mp4", "a_edit.mp4")
-COLUMNS = ("command", "video", "output", "marker", "ad", "fit", "keyframe", "args")
+COLUMNS = ("command", "video", "output", "marker", "ad", "fit", "keyframe", "args", "corners", "fix")
 
 
 def write_jobs(folder, rows, name: str = "jobs.csv"):
@@ -202,6 +202,9 @@ BAD = {
                                  "ad": "a.png"}], ["row 3", "the output of row 2"]),
     "bad option": ([{"output": "out/x.json", "args": "--stride 0"}], ["row 3", "argument --stride"]),
     "overwrite in args": ([{"output": "out/x.json", "args": "--overwrite"}], ["row 3", "--force"]),
+    "no marker nor corners": ([{"output": "out/x.json", "marker": ""}], ["row 3", "needs a marker or its corners"]),
+    "a missing fix file": ([{"output": "out/x.json", "fix": "nofix.csv"}], ["row 3", "--fix nofix.csv does not exist"]),
+    "bad corners": ([{"output": "out/x.json", "marker": "", "corners": "1,2,3"}], ["row 3", "X1,Y1"]),
 }
 
 
@@ -282,3 +285,26 @@ def test_a_worker_that_dies_fails_its_own_job_only(media, tmp_path):
     assert (s["out/long.json"]["status"], s["out/long.json"]["exit_code"]) == ("failed", "")
     assert "worker process died" in log.read_text()
     assert s["out/ok.json"]["status"] == "ok" and (tmp_path / "out" / "ok.json").exists()
+
+
+def test_rows_take_the_marker_by_its_corners_and_fixes(media, tmp_path):
+    """The corners and fix columns: text in CSV, and in JSONL also numbers, read as the options."""
+    from markeredit.batch import load_jobs
+
+    quad = [[20, 15], [100, 17], [98, 75], [21, 74]]
+    text = ",".join(str(v) for xy in quad for v in xy)
+    fixes = tmp_path / "fixes.csv"
+    fixes.parent.mkdir(parents=True, exist_ok=True)
+    fixes.write_text(f"4,{text}\n")
+    rows = [{"command": "track", "video": f"{media}/a.mp4", "output": "out/c.json", "corners": text,
+             "keyframe": "2", "fix": f"6:{text};fixes.csv"},
+            {"command": "insert-ad", "video": f"{media}/a.mp4", "output": "out/c.mp4", "corners": quad,
+             "ad": f"{media}/ad.png", "keyframe": 2}]
+    jobs = load_jobs(write_jobs(tmp_path, rows, "jobs.jsonl"))
+    assert f"--corners={text}" in jobs[0].argv and f"--fix=6:{text}" in jobs[0].argv
+    assert "--fix=fixes.csv" in jobs[0].argv and fixes.resolve() in jobs[0].inputs
+    assert any(a.startswith("--corners=20,15,100,17") for a in jobs[1].argv) and "--keyframe=2" in jobs[1].argv
+    r = run_cli("markeredit", "batch", tmp_path / "jobs.jsonl", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    track = json.loads((tmp_path / "out" / "c.json").read_text())
+    assert track["keyframe"] == 2 and [f["frame"] for f in track["fixes"]] == [4, 6]
