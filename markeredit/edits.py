@@ -67,15 +67,21 @@ def edit_layer(edit: np.ndarray, keyframe: np.ndarray, edit_alpha: np.ndarray | 
     return edit, np.clip(alpha * 1.5, 0, 1)
 
 
+def edit_box(alpha: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)``: the bounding box of what an edit's layer ``alpha`` ``(H, W)`` draws."""
+    ys, xs = np.nonzero(alpha > EDIT_SEEN)
+    if len(xs) == 0:
+        raise ValueError("the edit does not change the keyframe (nothing to propagate)")
+    return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+
+
 def default_region(alpha: np.ndarray, margin: float = 0.6, min_side: int = 96) -> tuple[int, int, int, int]:
     """``(x, y, w, h)``: the edit's bounding box grown by ``margin`` of its size on every side
     (at least ``min_side`` pixels), clipped to the frame: enough surface around the edit to
     track."""
-    ys, xs = np.nonzero(alpha > EDIT_SEEN)
-    if len(xs) == 0:
-        raise ValueError("the edit does not change the keyframe (nothing to propagate)")
+    x0, y0, w0, h0 = edit_box(alpha)
     H, W = alpha.shape
-    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    x1, y1 = x0 + w0, y0 + h0
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     w = min(max((x1 - x0) * (1 + 2 * margin), min_side), W)
     h = min(max((y1 - y0) * (1 + 2 * margin), min_side), H)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import logging
 import os
 import tempfile
 from collections.abc import Iterator, Sequence
@@ -23,8 +24,9 @@ from nm_core.outputs import atomic_output, output_group
 from .anchors import Anchor, Rectified, marker_from_corners
 from .composite import Layer, fit_ad
 from .debugview import debug_frame
-from .edits import Edit, edit_surfaces
+from .edits import Edit, edit_box, edit_surfaces
 from .handoff import ReportData, export_frame, open_exports
+from .regioncheck import RegionCheck
 from .report import write_report
 from .options import RenderOptions, TrackFiles, RunOptions
 from .render import Rendered, Renderer, Surface
@@ -33,6 +35,8 @@ from .track import FrameTrack, MapArchive, frame_record, tracks_to_csv, tracks_t
 from .timeline import ClipTracker, Keys, frames_before
 from .tracker import MarkerTracker, Tally, TrackerConfig, TrackState, track_many
 from .video import VideoError, VideoInfo, atomic_video, probe, read_frames
+
+log = logging.getLogger(__name__)
 
 
 def frame_at(video: str | os.PathLike, index: int) -> np.ndarray:
@@ -402,6 +406,9 @@ def propagate(video: str | os.PathLike, edits: Sequence[Edit], output: str | os.
         markers = [s.marker for s in surfaces]
         keys = Keys(keyframe, tuple(places), tuple({a.index: a.homography(m.shape[:2]) for a in f}
                                                    for f, m in zip(fixes, markers)))
+        # a region the user did not give may hold more than the edit's surface: watched
+        checks = [RegionCheck(s.marker, edit_box(s.layer.alpha)) if e.region is None and e.corners is None else None
+                  for e, s in zip(edits, surfaces)]
         track = _clip(video, info, markers, matcher, tracking, keys, Path(tmp), stack, bar, shown=True,
                       key=(key, before)).step
         renderer = Renderer(surfaces, render, debug=debug is not None)
@@ -411,8 +418,18 @@ def propagate(video: str | os.PathLike, edits: Sequence[Edit], output: str | os.
                              run.overwrite) as ex:
             def draw(items) -> Iterator[tuple[list[TrackState], Rendered]]:
                 for i, (frame, states) in enumerate(items):
+                    for check, s in zip(checks, states):
+                        if check is not None and i != keyframe:
+                            check.add(frame, s)
                     # on the keyframe the edit goes in exactly as drawn
                     yield states, renderer.draw(frame, states, exact=i == keyframe)
 
             _write_rendered(_staged(read_frames(video), [track, draw], run), out, dbg, ex, bar, markers, info.fps)
+    for e, check, (x, y) in zip(edits, checks, ((p[0, 2], p[1, 2]) for p in places)):
+        if check is not None and check.holds_more:
+            h, w = check.detail.shape
+            log.warning(f"{e.name or 'the edit'}: the surface it was tracked on (the edit's box grown, "
+                        f"{x:.0f},{y:.0f},{w},{h}) holds more than the edit's own: in {check.apart} of "
+                        f"{check.seen} frames part of it moved apart from the rest, and the edit may slide "
+                        "with it; give the surface with --corners (or --region)")
     return RunSummary(renderer.frames, renderer.tallies)
