@@ -297,7 +297,7 @@ def _files(a: Namespace, base: Path) -> tuple[list[tuple[str, Path]], list[Path]
 
     inputs = [("video", a.video), *(("marker", m) for m in a.marker or ()),
               *(("ad", x) for x in getattr(a, "ad", None) or ()), ("--weights", a.weights),
-              *(("--fix", f) for f in fix_files(a.fix))]
+              *(("--fix", f) for f in fix_files(a.fix)), ("--project", getattr(a, "project", None))]
     outputs = [getattr(a, k, None) for k in ("output", "csv", "maps", "report", "debug")]
     outs = [at(o) for o in [*outputs, *(getattr(a, "marker_out", None) or ())] if o]
     if a.export:

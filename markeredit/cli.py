@@ -111,6 +111,8 @@ def _footage(p: argparse.ArgumentParser) -> None:
     p.add_argument("--marker-out", action="append",
                    help="also save the marker taken from --corners as a picture; one per --corners")
     _fixes(p)
+    p.add_argument("--project", help="a markeredit studio project file: its keyframe, corners and fixes "
+                   "(options given here come first)")
 
 
 def _video_out(p: argparse.ArgumentParser) -> None:
@@ -186,6 +188,16 @@ def build_parser() -> argparse.ArgumentParser:
     _video_out(g)
     _common(g)
 
+    s = sub.add_parser("studio", help="pick the marker, track, fix and export on a page in the browser",
+                       epilog="example: markeredit studio clip.mp4\n"
+                              "         markeredit studio clip.mp4 --no-browser --port 8765")
+    s.add_argument("video")
+    s.add_argument("--project", help="the project file (default: <video stem>.project.json beside the video); "
+                   "read when it exists, written on save and export")
+    s.add_argument("--port", type=int_at_least(0), default=0, help="the port on 127.0.0.1 (default: a free one)")
+    s.add_argument("--no-browser", action="store_true", help="do not open the page in the browser")
+    s.add_argument("--method", default=None, help="nm_core method of the tracks (default: the project's, else hybrid)")
+
     b = sub.add_parser("batch", help="run many track, insert-ad and propagate jobs from a jobs file, in parallel",
                        epilog="example: markeredit batch campaign.csv --jobs 4\n"
                               "         markeredit batch campaign.jsonl --engine dask --address tcp://host:8786\n"
@@ -217,7 +229,8 @@ def _fix_files(a) -> list[str]:
 
 
 def _inputs(a) -> tuple:
-    return (a.video, *(a.marker or ()), *(getattr(a, "ad", None) or ()), *_fix_files(a), a.weights)
+    return (a.video, *(a.marker or ()), *(getattr(a, "ad", None) or ()), *_fix_files(a), a.weights,
+            getattr(a, "project", None))
 
 
 @dataclass(frozen=True)
@@ -229,6 +242,26 @@ class Markers:
     names: list[str]
     keys: object
     meta: dict
+
+
+def _apply_project(a) -> None:
+    """A studio project's keyframe, corners and fixes, where the command line gives none."""
+    if not a.project:
+        return
+    from pathlib import Path
+
+    import numpy as np
+
+    from .studio.project import Project
+
+    p = Project.load(a.project)
+    if (Path(a.project).parent / p.video).resolve() != Path(a.video).resolve():
+        raise ValueError(f"{a.project}: the project is for {p.video}, not {a.video}")
+    if not a.marker and not a.corners and p.corners is not None:
+        a.corners = [np.array(p.corners, np.float64)]
+    if not a.keyframe:
+        a.keyframe = p.keyframe
+    a.fix = [*a.fix, *(f"{f['frame']}:" + ",".join(str(v) for xy in f["corners"] for v in xy) for f in p.fixes)]
 
 
 def _one_each(a, option: str, values, per: str, count: int) -> None:
@@ -245,6 +278,7 @@ def _markers(a, frames: int, image=None) -> Markers:
     from .pipeline import frame_at, markers_from_corners
     from .timeline import Keys
 
+    _apply_project(a)
     if a.marker and a.corners:
         raise ValueError("give the marker as --marker pictures or as --corners in the keyframe, not both")
     if not a.marker and not a.corners:
@@ -486,6 +520,31 @@ def cmd_propagate(a) -> int:
     return _report(a, "edit carried to", r.tallies, r.frames, a.output)
 
 
+def cmd_studio(a) -> int:
+    import webbrowser
+
+    from .studio import open_studio
+    from .studio.server import serve
+    from .video import probe
+
+    probe(a.video)
+    with open_studio(a.video, a.project, a.port, a.method) as server:
+        def ready(url: str) -> None:
+            # the first line of the real stdout, at once: what a command prints is held until
+            # it ends, and this one ends when it is stopped
+            sys.__stdout__.write(url + "\n")
+            sys.__stdout__.flush()
+            if not a.no_browser:
+                webbrowser.open(url)
+
+        try:
+            serve(server, ready)
+        except KeyboardInterrupt:
+            pass
+    print("studio stopped")
+    return 0
+
+
 def cmd_batch(a) -> int:
     from .batch import BatchOptions, format_summary, run_batch
 
@@ -498,7 +557,8 @@ def cmd_batch(a) -> int:
     return r.exit_code
 
 
-COMMANDS = {"track": cmd_track, "insert-ad": cmd_insert_ad, "propagate": cmd_propagate, "batch": cmd_batch}
+COMMANDS = {"track": cmd_track, "insert-ad": cmd_insert_ad, "propagate": cmd_propagate, "studio": cmd_studio,
+            "batch": cmd_batch}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -52,6 +53,7 @@ class RunOptions:
     progress: bool = False
     inputs: tuple[str | os.PathLike, ...] = ()
     jobs: int | None = None
+    on_progress: Callable[[int, int], None] | None = None   # (steps done, steps in all), as the bar moves
 
     def __post_init__(self):
         if self.jobs is not None and self.jobs < 1:

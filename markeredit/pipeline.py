@@ -33,7 +33,7 @@ from .render import Rendered, Renderer, Surface
 from .stages import pipelined
 from .track import FrameTrack, MapArchive, frame_record, tracks_to_csv, tracks_to_json
 from .timeline import ClipTracker, Keys, frames_before
-from .tracker import MarkerTracker, Tally, TrackerConfig, TrackState, track_many
+from .tracker import MarkerTracker, Tally, TrackerConfig, TrackState
 from .video import VideoError, VideoInfo, atomic_video, probe, read_frames
 
 log = logging.getLogger(__name__)
@@ -101,9 +101,23 @@ def _video_out(path, info: VideoInfo, inputs: tuple, run: RunOptions):
     return atomic_video(path, info, inputs=inputs, overwrite=run.overwrite, crf=run.crf)
 
 
+class _Bar(tqdm):
+    """tqdm's bar that also reports to ``RunOptions.on_progress``."""
+
+    def __init__(self, *args, hook=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.hook, self.done = hook, 0
+
+    def update(self, n=1):
+        self.done += n
+        if self.hook is not None:
+            self.hook(self.done, self.total)
+        return super().update(n)
+
+
 def _bar(info: VideoInfo, desc: str, run: RunOptions, total: int | None = None) -> tqdm:
-    return tqdm(total=info.frames if total is None else total, desc=desc, unit="frame",
-                disable=not run.progress)
+    return _Bar(total=info.frames if total is None else total, desc=desc, unit="frame",
+                disable=not run.progress, hook=run.on_progress)
 
 
 def _staged(source: Iterator, steps: list, run: RunOptions) -> Iterator:
@@ -114,11 +128,6 @@ def _staged(source: Iterator, steps: list, run: RunOptions) -> Iterator:
     for step in steps:
         source = step(source)
     return source
-
-
-def _trackers(markers: Sequence[np.ndarray], matcher: Matcher, fps: float, config: TrackerConfig,
-              shown: bool = False) -> list[MarkerTracker]:
-    return [MarkerTracker(matcher, m, fps, config, shown=shown) for m in markers]
 
 
 def _check_keys(video, info: VideoInfo, keys: Keys) -> None:
@@ -140,7 +149,7 @@ def _clip(video, info: VideoInfo, markers: Sequence[np.ndarray], matcher: Matche
     clip = ClipTracker(markers, matcher, info.fps, folder, config, keys, shown=shown)
     stack.callback(clip.close)
     if keys.keyframe:
-        clip.backward(*(key or frames_before(video, keys.keyframe, folder, stack)), lambda: bar.update(1))
+        clip.backward(*(key or frames_before(video, keys.keyframe, folder, stack)), lambda i, states: bar.update(1))
     return clip
 
 
@@ -159,12 +168,29 @@ def _write_rendered(items: Iterator[tuple[list[TrackState], Rendered]], out, dbg
 
 
 def track_states(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher: Matcher,
-                 config: TrackerConfig = TrackerConfig(), progress: bool = False) -> Iterator[list[TrackState]]:
-    """Yield, for every frame of ``video``, each marker's state (one frame in memory at a time)."""
+                 config: TrackerConfig = TrackerConfig(), progress: bool = False, keys: Keys = Keys(),
+                 on_back=lambda i, states: None) -> Iterator[list[TrackState]]:
+    """Yield, for every frame of ``video`` in order, each marker's state (one frame in memory at
+    a time). keys: as ``save_track``'s; the frames before the keyframe are tracked first,
+    backward, ``on_back(index, states)`` called with each as it is found."""
     info = probe(video)
-    frames = tqdm(read_frames(video), total=info.frames, desc="track", unit="frame", disable=not progress)
-    for _, states in track_many(((None, f) for f in frames), _trackers(markers, matcher, info.fps, config), config):
-        yield states
+    _check_keys(video, info, keys)
+    with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
+        bar = stack.enter_context(tqdm(total=info.frames + keys.keyframe, desc="track", unit="frame",
+                                       disable=not progress))
+
+        def back(i: int, states: list[TrackState]) -> None:
+            bar.update(1)
+            on_back(i, states)
+
+        clip = ClipTracker(markers, matcher, info.fps, Path(tmp), config, keys)
+        stack.callback(clip.close)
+        if keys.keyframe:
+            clip.backward(*frames_before(video, keys.keyframe, Path(tmp), stack), back)
+        frames = stack.enter_context(contextlib.closing(read_frames(video)))
+        for _, states in clip.step(frames):
+            bar.update(1)
+            yield states
 
 
 def track_video(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher: Matcher,

@@ -131,9 +131,9 @@ class ClipTracker:
                               placed={k0: self.keys.placed_at(k)} if self.keys.placed_at(k) is not None else None)
                 for k, m in enumerate(self.markers)]
 
-    def backward(self, key: np.ndarray, before: DiskArray | None, on_frame=lambda: None) -> None:
+    def backward(self, key: np.ndarray, before: DiskArray | None, on_frame=lambda i, states: None) -> None:
         """Track from the keyframe ``key`` back to frame 0 over ``before`` (``frames_before``),
-        calling ``on_frame`` after each frame."""
+        calling ``on_frame(index, states)`` with each frame's states as they are found."""
         k0 = self.keys.keyframe
         if not k0:
             return
@@ -144,7 +144,7 @@ class ClipTracker:
         for i, states in track_many(frames, self._trackers(k0, -1), self.cfg):
             if i != k0:
                 self.store[i] = states
-                on_frame()
+                on_frame(i, states)
 
     def step(self, frames: Iterator[np.ndarray]) -> Iterator[tuple[np.ndarray, list[TrackState]]]:
         """Every frame of the video from frame 0, with each marker's state, in order."""
@@ -203,13 +203,16 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
     """``items``, every frame in order with each marker's state, re-anchored at ``keys.fixes``.
 
     For each fix, the marker is tracked from it forward and backward for ``relock_frames``
-    frames (never past the next fix), each re-locked run smoothed with the fix in it, and
-    every frame in the window takes ``relock_weight`` of it. Frames wait here only while a
+    frames (never past the next fix or the placed keyframe), each re-locked run smoothed with
+    the fix in it, and every frame in the window takes ``relock_weight`` of it, over the
+    window or the gap to that next anchor if it is nearer, so that it reaches 0 there. Frames wait here only while a
     fix ahead may still reach them: at most ``relock_frames`` and the smoothing's lag.
     """
     W = config.relock_frames
     fixes = [keys.fixes_of(k) for k in range(len(markers))]
-    order = [sorted(f) for f in fixes]
+    # a re-locked run stops at the next fix or at the keyframe's placement, both exact
+    order = [sorted(set(f) | ({keys.keyframe} if keys.placed_at(k) is not None else set()))
+             for k, f in enumerate(fixes)]
     fwd: list[dict[int, TrackState]] = [{} for _ in markers]     # re-locked forward from the last fix
     bwd: list[dict[int, TrackState]] = [{} for _ in markers]     # re-locked backward from the next fix
     running: list = [None] * len(markers)                         # (fix, tracker, smoother) forward
@@ -217,7 +220,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
     i = -1
 
     def fix_before(k: int, j: int) -> int | None:
-        """The last fix of marker k at or before frame j."""
+        """The last anchor (fix or placed keyframe) of marker k at or before frame j."""
         at = [f for f in order[k] if f <= j]
         return at[-1] if at else None
 
@@ -265,14 +268,17 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
                 fwd[k][j] = s
             running[k] = None
 
+    def relocked_from(k: int, f: int | None) -> bool:
+        return f is not None and f in fixes[k]
+
     def ready(j: int) -> bool:
         for k in range(len(markers)):
-            if j in fixes[k]:
+            if j in order[k]:
                 continue
             p, n = fix_before(k, j), fix_after(k, j)
-            if p is not None and j - p < W and j not in fwd[k]:
+            if relocked_from(k, p) and j - p < W and j not in fwd[k]:
                 return False
-            if n is not None and n - j < W and i < n:
+            if relocked_from(k, n) and n - j < W and i < n:
                 return False
         return True
 
@@ -282,9 +288,14 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
             if j in fixes[k]:
                 out.append(TrackState.placed(j, fixes[k][j]))
                 continue
+            if b.exact:           # the keyframe's placement
+                out.append(b)
+                continue
             p, n = fix_before(k, j), fix_after(k, j)
-            wf = relock_weight(j - p, W) if p is not None else 0.0
-            wb = relock_weight(n - j, W) if n is not None else 0.0
+            # between two anchors nearer than the window, each fades out by the other
+            span = min(W, n - p) if p is not None and n is not None else W
+            wf = relock_weight(j - p, span) if relocked_from(k, p) else 0.0
+            wb = relock_weight(n - j, span) if relocked_from(k, n) else 0.0
             if wf == 0.0 and wb == 0.0:
                 out.append(b)
                 continue
@@ -299,8 +310,9 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
     for frame, states in items:
         i += 1
         for k in range(len(markers)):
-            if i in fixes[k]:
+            if i in order[k]:
                 finish(k)
+            if i in fixes[k]:
                 carry[k][i] = correction(k, i, frame)
                 # backward from the fix, over the frames waiting here, never past the last fix
                 p = fix_before(k, i - 1)

@@ -233,6 +233,18 @@ def test_a_fix_repairs_the_frames_around_a_bad_one(clip, tmp_path):
     assert err(out[18][1][0], 18) < 1e-6
 
 
+def test_a_fix_near_the_keyframe_leaves_both_exact(clip, tmp_path):
+    key, at = 20, 24
+    moved = truth(at) + [[3.0, 0.0]] * 4
+    _, frames = track(clip, tmp_path, "near", "--corners", flat(truth(key)), "--keyframe", str(key),
+                      "--fix", f"{at}:{flat(moved)}")
+    assert np.abs(np.array(frames[key]["corners"]) - truth(key)).max() < 0.01
+    assert np.abs(np.array(frames[at]["corners"]) - moved).max() < 0.01
+    # between them the fix's correction fades towards the keyframe, and stops there
+    gap = [np.abs(np.array(frames[i]["corners"]) - truth(i)).max() for i in range(key, at + 1)]
+    assert all(a <= b + 0.3 for a, b in zip(gap, gap[1:])), np.round(gap, 2)
+
+
 def test_fixes_from_a_file_match_the_same_fixes_given_inline(clip, tmp_path):
     at = 30
     moved = truth(at) + [[2.0, 2.0]] * 4
