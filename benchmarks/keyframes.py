@@ -4,8 +4,9 @@
                                    [--method M] [--out data/keyframes]
 
 Every clip is one of ``stress.py``'s renders (its poster, backdrop, motion and seed drawn per
-clip), flat (``planar``) or bending (``bending``), with its true corners per frame. On each,
-``markeredit track`` runs:
+clip), flat (``planar``) or slowly bending (``bending``; fast folds are ``stress.py``'s own
+condition), with its true corners per frame; ``vb-planar`` and ``vb-bending`` are the video
+benchmark's two renders of those kinds (one clip each). On each, ``markeredit track`` runs:
 
 - ``picture, key 0``: from the poster's picture, starting at frame 0 (the reference);
 - ``picture, key mid``: from the picture, with ``--keyframe`` the middle frame (tracked both ways);
@@ -27,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+import nm_core
 import stress
+import video_benchmark as vb
 from markeredit.tracker import TrackerConfig
 from nm_core.synth.pool import ImagePool
 
@@ -85,11 +88,23 @@ def run_clip(d: Path, frames: int, method: list[str]) -> dict:
     return out
 
 
+def render(cond: str, k: int, frames: int, d: Path, pool: ImagePool) -> None:
+    """Clip k of a condition into ``d``: ``video.mp4``, ``poster.png``, ``corners.npy`` and ``shown.npy``."""
+    if not cond.startswith("vb-"):
+        stress.render_clip(cond, stress.draw(cond, k, pool), frames, d)
+        return
+    variant = next(v for v in vb.VARIANTS if v.name == cond[3:])
+    poster, ad, backdrop, texture = vb.scene()
+    vb.render_pair(variant, frames, d, poster, ad, backdrop, texture)
+    nm_core.save_image(d / "poster.png", poster)
+    np.save(d / "shown.npy", np.ones(frames))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=int, default=6, help="rendered clips per condition")
     ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--conditions", default="planar,bending")
+    ap.add_argument("--conditions", default="planar,bending,vb-planar,vb-bending")
     ap.add_argument("--method", default="default", help="default (the command's own), or an nm_core method")
     ap.add_argument("--out", default="data/keyframes")
     a = ap.parse_args()
@@ -98,10 +113,10 @@ def main() -> None:
     results = {}
     for cond in a.conditions.split(","):
         rows = []
-        for k in range(a.clips):
+        for k in range(1 if cond.startswith("vb-") else a.clips):
             d = Path(a.out) / cond / f"clip{k}"
             if not (d / "corners.npy").is_file() or len(np.load(d / "corners.npy")) != a.frames:
-                stress.render_clip(cond, stress.draw(cond, k, pool), a.frames, d)
+                render(cond, k, a.frames, d, pool)
             rows.append(run_clip(d, a.frames, method))
         results[cond] = rows
     print(f"{a.clips} clips per condition, {a.frames} frames, {stress.W}x{stress.H}, method {a.method}; "

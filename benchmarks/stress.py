@@ -106,7 +106,8 @@ def draw(condition: str, k: int, pool: ImagePool) -> Scene:
     return Scene(poster, ad, backdrop, motion, (float(rng.uniform(0.2, 0.45)), float(rng.uniform(0, 2 * np.pi))),
                  float(rng.uniform(0.25, 0.30)), float(rng.uniform(0.5, 1.5)),
                  float(rng.uniform(1.5, 2.5)), float(rng.uniform(0.02, 0.06)), float(rng.uniform(2.0, 5.0)),
-                 g * rng.uniform(0.08, 0.14), float(rng.uniform(2.0, 3.5)),
+                 g * rng.uniform(0.08, 0.14),
+                 float(rng.uniform(0.5, 1.0) if condition == "bending" else rng.uniform(2.0, 3.5)),
                  np.array([*start, *end, rng.uniform(30, 45), rng.uniform(45, 65)]), seed)
 
 

@@ -1,6 +1,8 @@
-"""markeredit studio: the server's API and its security, tracked and exported as the page does it."""
+"""markeredit studio: the server's API and its security, tracked and exported as the page does it,
+and the page itself in a real browser."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -8,6 +10,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -189,3 +192,110 @@ def test_the_command_prints_its_url_first_and_ctrl_c_leaves_no_temporary_files(c
     assert list(scratch.iterdir()) == []
     with pytest.raises(urllib.error.URLError):
         urllib.request.urlopen(url, timeout=5)
+
+
+# --- in a real browser ------------------------------------------------------------------------
+# Headless chromium through Selenium, as a user works; skips where chromium, its driver or
+# Selenium is missing (.ci/run installs them). MARKEREDIT_SCREENSHOTS: a folder to keep the
+# page's screenshots in (docs/ has them).
+
+def browser():
+    webdriver = pytest.importorskip("selenium.webdriver", reason="Selenium is not installed (pip install selenium)")
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    binary = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    if not binary or not driver:
+        pytest.skip("chromium or chromedriver is not installed (apt-get install chromium chromium-driver)")
+    options = Options()
+    options.binary_location = binary
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1400,900",
+                 "--disable-dev-shm-usage"):
+        options.add_argument(flag)
+    return webdriver.Chrome(service=Service(driver), options=options)
+
+
+def wait_for(condition, what, timeout: float = 180):
+    """Poll ``condition`` until it is true; ``what`` (text, or a function giving it) says what
+    was awaited when it never is."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
+
+
+def test_a_user_clicks_the_corners_tracks_fixes_a_frame_and_exports(clip, tmp_path):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    from markeredit.studio import open_studio
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes((clip / "clip.mp4").read_bytes())
+    shots = Path(os.environ["MARKEREDIT_SCREENSHOTS"]) if os.environ.get("MARKEREDIT_SCREENSHOTS") else tmp_path
+    with open_studio(video, method="sift-h+flow") as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        base, headers = server.url.split("?")[0], {"X-Token": server.token}
+        state = lambda: json.loads(request(base + "api/state", headers=headers)[1])
+        d = browser()
+        try:
+            d.get(server.url)
+            canvas = d.find_element(By.ID, "view")
+            wait_for(lambda: state()["decoded"] == N, "the frames")
+            wait_for(lambda: d.execute_script("return image.naturalWidth > 0"), "the first frame")
+
+            def at(p):
+                """Where frame pixel p is on the canvas, as an offset from its centre."""
+                r = canvas.rect
+                return ((p[0] + 0.5) * r["width"] / W - r["width"] / 2,
+                        (p[1] + 0.5) * r["width"] / W - r["height"] / 2)
+
+            key = 0
+            for p in truth(key):
+                ActionChains(d).move_to_element_with_offset(canvas, *at(p)).click().perform()
+            assert d.find_element(By.ID, "status").text == "4 corners: press Track"
+            d.save_screenshot(str(shots / "studio_corners.png"))
+            d.find_element(By.ID, "track").click()
+            wait_for(lambda: d.find_element(By.ID, "status").text == "track done", "the track")
+            placed = state()["track"]
+            assert len(placed) == N
+            # the clicks land within a pixel of the true corners (the canvas is drawn scaled)
+            assert np.abs(np.array(placed[str(key)]["corners"]) - truth(key)).max() < 1.0
+
+            # to frame 9 with the arrow keys, then drag its top-left corner 3 px right
+            canvas.send_keys(*[Keys.ARROW_RIGHT] * 9)
+            assert d.find_element(By.ID, "frame-no").text == "9"
+            tl = placed["9"]["corners"][0]
+            step = canvas.rect["width"] / W
+            ActionChains(d).move_to_element_with_offset(canvas, *at(tl)).click_and_hold() \
+                .move_by_offset(round(3 * step), 0).release().perform()
+            assert d.find_element(By.ID, "fixes").text == "9"
+            d.find_element(By.ID, "track").click()
+            done = lambda s: s["project"]["fixes"] and s["job"]["finished"] and s
+            fixed = wait_for(lambda: done(state()), "the track with the fix")["track"]
+            wait_for(lambda: d.find_element(By.ID, "status").text == "track done", "the page to say so")
+            assert fixed["9"]["corners"][0][0] == pytest.approx(tl[0] + 3, abs=1.0)
+            assert fixed["0"] == placed["0"]        # far from the fix: unchanged
+            d.save_screenshot(str(shots / "studio_fix.png"))
+
+            d.find_element(By.ID, "ad").send_keys(str(clip / "ad.png"))
+            wait_for(lambda: d.find_element(By.ID, "status").text.startswith("loaded"), "the ad")
+            d.find_element(By.ID, "export").click()
+            said = lambda: (d.find_element(By.ID, "status").text, d.find_element(By.ID, "error").text)
+            wait_for(lambda: said()[0] in ("export done", "export failed"), lambda: f"the export (the page says {said()})", timeout=30)
+            assert said() == ("export done", ""), said()
+            links = [a.text for a in d.find_elements(By.CSS_SELECTOR, "#files a")]
+            for name in ("clip.track.json", "clip.track_ae.txt", "clip.track.nk", "clip.insert.mp4"):
+                assert name in links and (tmp_path / name).is_file(), name
+            exported = json.loads((tmp_path / "clip.track.json").read_text())
+            assert exported["fixes"][0]["frame"] == 9
+            assert d.find_element(By.ID, "error").text == ""
+            d.save_screenshot(str(shots / "studio_export.png"))
+        finally:
+            d.quit()
+            server.shutdown()

@@ -69,6 +69,10 @@ class Studio(ThreadingHTTPServer):
         self.session, self.token = session, secrets.token_urlsafe(24)
         super().__init__((HOST, port), Handler)
 
+    def handle_error(self, request, client_address) -> None:
+        # a page closed or reloaded midway (a broken pipe): nothing the user must hear of
+        log.debug("the connection from %s ended midway", client_address, exc_info=True)
+
     @property
     def url(self) -> str:
         return f"http://{HOST}:{self.server_address[1]}/?token={self.token}"
@@ -96,6 +100,7 @@ class Handler(BaseHTTPRequestHandler):
         self._send(status, json.dumps(value).encode(), "application/json")
 
     def _body(self, limit: int) -> bytes:
+        self.consumed = True
         length = self.headers.get("Content-Length")
         if length is None or not length.isdigit():
             raise Refused(HTTPStatus.LENGTH_REQUIRED, "the request has no length")
@@ -121,6 +126,14 @@ class Handler(BaseHTTPRequestHandler):
         return secrets.compare_digest(given.encode(), self.server.token.encode())
 
     def _handle(self, method: str) -> None:
+        self.consumed = method == "get"
+        try:
+            self._route(method)
+        finally:
+            if not self.consumed:      # a body the route did not read must not be read as the next request
+                self.close_connection = True
+
+    def _route(self, method: str) -> None:
         url = urlsplit(self.path)
         query = parse_qs(url.query)
         try:
@@ -151,7 +164,9 @@ class Handler(BaseHTTPRequestHandler):
     def get_index(self, rest: list[str], query: dict) -> None:
         if rest:
             raise Refused(HTTPStatus.NOT_FOUND, "no such page")
-        self._send(HTTPStatus.OK, asset("index.html"), "text/html; charset=utf-8")
+        # the page's own assets carry the token too: a browser sends no header for them
+        page = asset("index.html").replace(b"@TOKEN@", self.server.token.encode())
+        self._send(HTTPStatus.OK, page, "text/html; charset=utf-8")
 
     def get_assets(self, rest: list[str], query: dict) -> None:
         if len(rest) != 1 or rest[0] not in ASSETS:
@@ -202,9 +217,11 @@ class Handler(BaseHTTPRequestHandler):
         self._json({"name": self.server.session.set_picture(rest[0], name, data)})
 
     def post_export(self, rest: list[str], query: dict) -> None:
+        self._args()
         self._json({"job": self.server.session.start_export().view()})
 
     def post_project(self, rest: list[str], query: dict) -> None:
+        self._args()
         s = self.server.session
         s.save_project()
         self._json({"file": s.project_path.name})

@@ -116,9 +116,9 @@ class Session:
             if not f["frame"] < self.info.frames:
                 raise ValueError(f"the fix at frame {f['frame']} is outside the video's {self.info.frames} frames")
         self.cancel()
-        self.project = project
         job = Job("track", self.info.frames)
         self.job, self.track = job, {}
+        self.project = project
         taken = marker_from_corners(frame_at(self.video, keyframe), np.array(corners, np.float64))
         self.marker = taken.marker
         keys = self._keys(taken.marker.shape[:2], taken.homography)

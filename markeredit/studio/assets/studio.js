@@ -81,6 +81,15 @@ function magnify(ev) {
   lctx.moveTo(0, loupe.height / 2); lctx.lineTo(loupe.width, loupe.height / 2); lctx.stroke();
 }
 
+// the frame as large as the page has room for, whole, in its own aspect
+function fit() {
+  if (!info) return;
+  const s = Math.min($("stage").clientWidth / info.width, (window.innerHeight - 70) / info.height);
+  view.style.width = `${info.width * s}px`;
+  view.style.height = `${info.height * s}px`;
+}
+window.addEventListener("resize", fit);
+
 // --- frames -----------------------------------------------------------------------------
 function show(i) {
   if (!info) return;
@@ -223,6 +232,7 @@ async function start() {
     $("frames").textContent = info.frames;
     $("slider").max = info.frames - 1;
     view.width = info.width; view.height = info.height;
+    fit();
     const p = info.project;
     keyframe = p.keyframe || 0;
     corners = p.corners ? p.corners.map((c) => c.slice()) : [];
