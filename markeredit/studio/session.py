@@ -7,6 +7,7 @@ runs at a time, and a new track replaces a running one.
 from __future__ import annotations
 
 import os
+import re
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -255,14 +256,12 @@ class Session:
                 files = TrackFiles(track_file, exports=EXPORTS, report=self.folder / f"{stem}.report.html")
                 save_track(self.video, [taken.marker], matcher, files, meta, names=["corners"], run=run_opts,
                            keys=keys)
-                job.files = sorted(p.name for p in self.folder.iterdir()
-                                   if p.name.startswith(f"{stem}.") and not p.name.startswith("."))
+                job.files = self._outputs()
                 if ad is not None:
                     base = job.done
                     insert_ad(self.video, [taken.marker], [ad], self.folder / f"{stem}.insert.mp4", matcher,
                               run=run_opts, keys=keys)
-                job.files = sorted(p.name for p in self.folder.iterdir()
-                                   if p.name.startswith(f"{stem}.") and not p.name.startswith("."))
+                job.files = self._outputs()
             except Exception as e:   # noqa: BLE001 - shown on the page, the server goes on
                 job.error = str(e).splitlines()[0] if str(e) else type(e).__name__
             finally:
@@ -270,6 +269,12 @@ class Session:
 
         threading.Thread(target=run, daemon=True, name="studio-export").start()
         return job
+
+    def _outputs(self) -> list[str]:
+        """The project's files in its folder (the video aside), an image sequence by its first."""
+        names = sorted(p.name for p in self.folder.iterdir()
+                       if p.name.startswith(f"{self.video.stem}.") and p.name != self.video.name)
+        return [n for n in names if not re.search(r"\.(?!0*1\.)\d{4,}\.\w+$", n)]
 
     def frame_exact(self, i: int) -> np.ndarray:
         """Frame ``i`` as the video has it (not the JPEG the page shows)."""

@@ -44,7 +44,10 @@ function outline(pts, colour, handles) {
   if (handles) pts.forEach((p, k) => {
     const [x, y] = toCanvas(p);
     ctx.fillStyle = colour; ctx.fillRect(x - 4, y - 4, 8, 8);
-    ctx.fillStyle = "#000"; ctx.font = "11px sans-serif"; ctx.fillText(["TL", "TR", "BR", "BL"][k], x + 6, y - 6);
+    ctx.font = "bold 12px sans-serif"; ctx.lineWidth = 3; ctx.strokeStyle = "#000";
+    const label = ["TL", "TR", "BR", "BL"][k];
+    ctx.strokeText(label, x + 6, y - 6); ctx.fillText(label, x + 6, y - 6);
+    ctx.lineWidth = 2;
   });
 }
 
