@@ -296,3 +296,35 @@ def test_propagate_on_corners_keeps_the_edit_on_the_surface(clip, tmp_path):
         x, y = int(round(p[0])), int(round(p[1]))
         assert f[y, x, 0] > 200 and f[y, x, 1] < 80, (i, f[y, x])
     assert Anchor(0, truth(0)).homography((MH, MW)).shape == (3, 3)
+
+
+def test_the_region_check_tells_a_region_on_the_surface_from_one_that_takes_in_the_background():
+    """propagate's warning: a region all on the poster moves as one; one grown onto the static
+    backdrop around the moving poster does not."""
+    from markeredit.regioncheck import RegionCheck
+    from markeredit.tracker import TrackState
+
+    poster = make_poster(np.random.default_rng(3), MH, MW)
+    bg = make_poster(np.random.default_rng(4), H, W).astype(np.float32)
+    frames = [film(poster, bg, pose(t)) for t in range(0, N, 4)]
+    key = frames[0]
+
+    def check(box):
+        x, y, w, h = box                      # the region, in keyframe pixels
+        marker = key[y:y + h, x:x + w]
+        # the edit's own box: the middle of the poster, as the region's core
+        centre = apply_homography(pose(0), np.array([[MW / 2, MH / 2]]))[0] - [x, y]
+        core = (int(centre[0]) - 20, int(centre[1]) - 15, 40, 30)
+        rc = RegionCheck(marker, core)
+        crop = np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]])
+        for t, f in zip(range(0, N, 4), frames):
+            # the region moves as the poster does from the keyframe
+            Hm = pose(t) @ np.linalg.inv(pose(0)) @ crop
+            rc.add(f, TrackState(t, homography=Hm, visible=True))
+        return rc
+
+    c = truth(0)
+    on = (int(c[:, 0].min()) + 6, int(c[:, 1].min()) + 8, 80, 50)
+    assert not check(on).holds_more, (check(on).apart, check(on).seen)
+    wide = check((max(0, int(c[:, 0].min()) - 40), max(0, int(c[:, 1].min()) - 30), 200, 160))
+    assert wide.holds_more and wide.seen == len(frames)
