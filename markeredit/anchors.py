@@ -19,6 +19,7 @@ import numpy as np
 from nm_core.geometry import marker_corners, rectify
 
 INLINE_FIX = re.compile(r"\s*\d+\s*:")   # "N:X1,Y1,..." (else the name of a file of fixes)
+MAX_COORD = 1e6       # frame pixels: corners further out are a typing error
 MIN_SIDE = 8          # marker pixels: the smallest side a marker taken from corners may have
 MAX_SIDE = 4096       # ... and the largest
 
@@ -41,6 +42,8 @@ def corners_error(corners: np.ndarray) -> str | None:
     make a convex quadrilateral, clockwise on the screen from top-left (x right, y down)."""
     if corners.shape != (4, 2) or not np.isfinite(corners).all():
         return "give 4 corners as x,y pairs of numbers"
+    if np.abs(corners).max() > MAX_COORD:
+        return f"a corner lies more than {MAX_COORD:g} pixels away"
     edges = np.roll(corners, -1, axis=0) - corners
     turns = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
     if (np.abs(turns) < 1e-6).any() or np.linalg.norm(edges, axis=1).min() < 1.0:
@@ -138,6 +141,9 @@ def fixes_from(values: list[str]) -> list[Anchor]:
                 fixes.append(parse_fix(text))
             except ValueError as e:
                 raise ValueError(f"--fix {text}: {e}") from None
+        elif "," in text and not Path(text).exists():
+            raise ValueError(f"--fix {text}: a fix is N:X1,Y1,...,Y4 (the frame, a colon, then the corners) or a "
+                             "file of fixes")
         else:
             fixes += read_fixes(text)
     return fixes
@@ -198,6 +204,10 @@ def marker_from_corners(frame: np.ndarray, corners: np.ndarray,
     if out.any():
         k = int(np.argmax(out))
         raise ValueError(f"corner {k + 1} ({corners[k, 0]:g}, {corners[k, 1]:g}) is outside the {W}x{H} frame")
+    side = lambda a, b: float(np.linalg.norm(corners[a] - corners[b]))
+    if min(side(0, 1), side(1, 2), side(2, 3), side(3, 0)) < MIN_SIDE:
+        raise ValueError(f"the quadrilateral is too small to take a marker from: each side must be at least "
+                         f"{MIN_SIDE} pixels")
     w, h = size or marker_size(corners)
     if not (MIN_SIDE <= w <= MAX_SIDE and MIN_SIDE <= h <= MAX_SIDE):
         raise ValueError(f"a marker of {w}x{h} pixels: each side must be {MIN_SIDE} to {MAX_SIDE}")

@@ -102,9 +102,10 @@ def _footage(p: argparse.ArgumentParser) -> None:
     p.add_argument("--corners", type=_corners, action="append",
                    help="X1,Y1,X2,Y2,X3,Y3,X4,Y4: the marker's corners in the keyframe, top-left, top-right, "
                         "bottom-right, bottom-left, in frame pixels: the marker is what the keyframe shows "
-                        "there, rectified (in place of --marker; repeat it for several)")
-    p.add_argument("--keyframe", type=int_at_least(0), default=0,
-                   help="the frame the track starts from, backward and forward (default 0)")
+                        "there, rectified (in place of --marker; repeat it for several; write --corners=-3,... "
+                        "when the first value is negative)")
+    p.add_argument("--keyframe", type=int_at_least(0), default=None,
+                   help="the frame the track starts from, backward and forward (default 0, or the --project's)")
     p.add_argument("--marker-size", type=_size, action="append",
                    help="WxH of the marker taken from --corners (default: the lengths of the corners' "
                         "sides); one per --corners")
@@ -141,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("track", help="export the marker's position in every frame",
                        epilog="example: markeredit track clip.mp4 --marker poster.png -o track.json\n"
+                              "         markeredit track clip.mp4 --corners 432,216,741,211,741,700,432,700 "
+                              "--keyframe 0 -o track.json\n"
                               "         markeredit track clip.mp4 --marker a.png --marker b.png -o track.json\n"
                               "         markeredit track photo.jpg --marker cover.png -o track.json")
     t.add_argument("video", help="a video, or a photo")
@@ -259,7 +262,7 @@ def _apply_project(a) -> None:
         raise ValueError(f"{a.project}: the project is for {p.video}, not {a.video}")
     if not a.marker and not a.corners and p.corners is not None:
         a.corners = [np.array(p.corners, np.float64)]
-    if not a.keyframe:
+    if a.keyframe is None:
         a.keyframe = p.keyframe
     a.fix = [*a.fix, *(f"{f['frame']}:" + ",".join(str(v) for xy in f["corners"] for v in xy) for f in p.fixes)]
 
@@ -279,6 +282,8 @@ def _markers(a, frames: int, image=None) -> Markers:
     from .timeline import Keys
 
     _apply_project(a)
+    if a.keyframe is None:
+        a.keyframe = 0
     if a.marker and a.corners:
         raise ValueError("give the marker as --marker pictures or as --corners in the keyframe, not both")
     if not a.marker and not a.corners:
@@ -307,6 +312,9 @@ def _markers(a, frames: int, image=None) -> Markers:
     fixes = check_fixes(fixes_from(a.fix), frames, a.video)
     if fixes and len(pictures) > 1:
         raise ValueError("--fix places one marker's corners: track one marker at a time to fix it")
+    if any(f.index == a.keyframe for f in fixes):
+        raise ValueError(f"--fix: frame {a.keyframe} is the keyframe, where the track starts (give its corners "
+                         "with --corners, or fix another frame)")
     if a.keyframe or a.corners:
         meta["keyframe"] = a.keyframe
     if fixes:

@@ -141,15 +141,16 @@ def _check_keys(video, info: VideoInfo, keys: Keys) -> None:
 
 def _clip(video, info: VideoInfo, markers: Sequence[np.ndarray], matcher: Matcher, config: TrackerConfig,
           keys: Keys, folder: Path, stack: contextlib.ExitStack, bar: tqdm, shown: bool = False,
-          key: tuple | None = None) -> ClipTracker:
+          decoded: tuple | None = None) -> ClipTracker:
     """The whole clip's tracker, its backward pass from the keyframe done (``bar`` counting
     its frames): its ``step`` is the tracking step, frames in, ``(frame, [each marker's
-    smoothed state])`` out, in order. key: ``timeline.frames_before``'s answer, where the
+    smoothed state])`` out, in order. decoded: ``timeline.frames_before``'s answer, where the
     caller has it already."""
     clip = ClipTracker(markers, matcher, info.fps, folder, config, keys, shown=shown)
     stack.callback(clip.close)
     if keys.keyframe:
-        clip.backward(*(key or frames_before(video, keys.keyframe, folder, stack)), lambda i, states: bar.update(1))
+        key, before = decoded or frames_before(video, keys.keyframe, folder, stack)
+        clip.backward(key, before, lambda i, states: bar.update(1))
     return clip
 
 
@@ -436,7 +437,7 @@ def propagate(video: str | os.PathLike, edits: Sequence[Edit], output: str | os.
         checks = [RegionCheck(s.marker, edit_box(s.layer.alpha)) if e.region is None and e.corners is None else None
                   for e, s in zip(edits, surfaces)]
         track = _clip(video, info, markers, matcher, tracking, keys, Path(tmp), stack, bar, shown=True,
-                      key=(key, before)).step
+                      decoded=(key, before)).step
         renderer = Renderer(surfaces, render, debug=debug is not None)
         with output_group(), atomic_video(output, info, inputs=ins, overwrite=run.overwrite, crf=run.crf) as out, \
                 _video_out(debug, info, ins, run) as dbg, \

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -37,7 +37,7 @@ class Keys:
 
     keyframe: int = 0
     placed: tuple[np.ndarray | None, ...] = ()
-    fixes: tuple[dict[int, np.ndarray], ...] = field(default=())
+    fixes: tuple[dict[int, np.ndarray], ...] = ()
 
     @staticmethod
     def of(keyframe: int = 0, placed: Sequence[np.ndarray | None] = (),

@@ -7,10 +7,11 @@ import fcntl
 import logging
 import os
 import re
-import signal
 import shutil
+import signal
 import stat
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Iterator
@@ -235,25 +236,32 @@ def remove_stale_parts(path: str | os.PathLike) -> list[Path]:
     return removed
 
 
-_GROUP: list[OutputGroup] = []
+# Each thread its own groups: a server that runs a command's work in a thread of its own (the
+# studio's exports) must see those outputs land when that work ends, not when the server does.
+_LOCAL = threading.local()
+
+
+def _groups() -> list[OutputGroup]:
+    return _LOCAL.__dict__.setdefault("groups", [])
 
 
 @contextlib.contextmanager
 def output_group() -> Iterator[OutputGroup]:
-    """Make every ``atomic_output`` inside the block land together when it ends, or none
-    of them if it fails. Nested groups join the outermost one."""
-    if _GROUP:
-        yield _GROUP[-1]
+    """Make every ``atomic_output`` inside the block (in this thread) land together when it
+    ends, or none of them if it fails. Nested groups join the outermost one."""
+    groups = _groups()
+    if groups:
+        yield groups[-1]
         return
     g = OutputGroup()
-    _GROUP.append(g)
+    groups.append(g)
     try:
         yield g
-        _GROUP.remove(g)
+        groups.remove(g)
         g.commit()
     except BaseException:
-        if g in _GROUP:
-            _GROUP.remove(g)
+        if g in groups:
+            groups.remove(g)
         g.discard()
         raise
 
@@ -266,7 +274,8 @@ def atomic_output(path: str | os.PathLike, *, inputs: tuple = (), overwrite: boo
     The temporary name keeps the suffix so that writers that pick a format by suffix work.
     """
     p = check_output(path, inputs=inputs, overwrite=overwrite)
-    group = _GROUP[-1] if _GROUP else None
+    groups = _groups()
+    group = groups[-1] if groups else None
     if group is not None and any(final.resolve() == p.resolve() for _, final in group.staged):
         raise OutputError(f"{p}: given as two outputs; name each its own file")
     # A signal between creating the file and entering the cleanup would leave it behind:

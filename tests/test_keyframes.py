@@ -269,6 +269,10 @@ def test_bad_corners_keyframes_and_fixes_are_one_line_errors(clip, tmp_path):
         (("--marker", poster, "--marker", poster, "--fix", f"3:{c}"), "one marker"),
         (("--marker", poster, "--marker-out", tmp_path / "m.png"), "--corners"),
         (("--corners", c, "--marker-out", tmp_path / "m.txt"), "m.txt"),
+        (("--corners", c, "--keyframe", "0", "--fix", f"0:{c}"), "is the keyframe"),
+        (("--marker", poster, "--fix", "3," + c), "a fix is N:X1"),
+        (("--corners", "5,5,6,5,6,6,5,6"), "too small"),
+        (("--corners", "0,0,1e300,0,1e300,1e300,0,1e300"), "more than"),
     ]
     for args, words in cases:
         r = run_cli("markeredit", "track", video, "-o", out, *args)

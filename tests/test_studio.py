@@ -162,6 +162,12 @@ def test_track_fix_preview_export_and_the_project_reruns_on_the_command_line(stu
     exported = json.loads((tmp_path / "clip.track.json").read_text())
     assert exported["keyframe"] == key and exported["fixes"][0]["frame"] == 9
 
+    # a second export asks before it replaces the first one's files
+    status, body = request(base + "api/export", data=b"{}", headers=headers, method="POST")
+    assert status == 409 and "clip.track.json" in json.loads(body)["exists"]
+    status, _ = request(base + "api/export", data=b'{"replace": true}', headers=headers, method="POST")
+    assert status == 200 and wait_job(base, headers)["error"] is None
+
     out = tmp_path / "again.json"
     r = run_cli("markeredit", "track", tmp_path / "clip.mp4", "--project", tmp_path / "clip.project.json",
                 "-o", out, "--method", "sift-h+flow", "--quiet")
@@ -169,6 +175,34 @@ def test_track_fix_preview_export_and_the_project_reruns_on_the_command_line(stu
     again = json.loads(out.read_text())
     assert [f["corners"] for f in again["tracks"][0]["frames"]] == \
         [f["corners"] for f in exported["tracks"][0]["frames"]]
+    # a keyframe given on the command line comes before the project's, 0 too
+    r = run_cli("markeredit", "track", tmp_path / "clip.mp4", "--project", tmp_path / "clip.project.json",
+                "--corners", ",".join(str(v) for v in truth(0).ravel()), "--keyframe", "0",
+                "-o", tmp_path / "k0.json", "--method", "sift-h+flow", "--quiet")
+    assert r.returncode == 0, r.stderr
+    k0 = json.loads((tmp_path / "k0.json").read_text())
+    assert k0["keyframe"] == 0 and np.abs(np.array(k0["tracks"][0]["frames"][0]["corners"]) - truth(0)).max() < 0.01
+
+
+def test_a_refused_track_changes_nothing_and_a_new_track_replaces_a_running_one(studio):
+    server, base, headers = studio
+    first = {"keyframe": 2, "corners": truth(2).tolist(), "fixes": []}
+    assert request(base + "api/track", data=json.dumps(first).encode(), headers=headers, method="POST")[0] == 200
+    done = wait_job(base, headers)
+    before = json.loads(request(base + "api/state", headers=headers)[1])
+    bad = {"keyframe": 2, "corners": [[-50, 5], [100, 5], [100, 80], [5, 80]], "fixes": []}
+    status, body = request(base + "api/track", data=json.dumps(bad).encode(), headers=headers, method="POST")
+    assert status == 400 and "outside" in json.loads(body)["error"]
+    after = json.loads(request(base + "api/state", headers=headers)[1])
+    assert after["job"] == done and after["track"] == before["track"] and after["project"] == before["project"]
+    # a track, then at once another from another keyframe: only the second one's frames remain
+    other = {"keyframe": 12, "corners": truth(12).tolist(), "fixes": []}
+    for body in (first, other):
+        assert request(base + "api/track", data=json.dumps(body).encode(), headers=headers, method="POST")[0] == 200
+    job = wait_job(base, headers)
+    track = json.loads(request(base + "api/state", headers=headers)[1])["track"]
+    assert job["done"] == N and len(track) == N
+    assert np.abs(np.array(track["12"]["corners"]) - truth(12)).max() < 0.01
 
 
 def test_the_command_prints_its_url_first_and_ctrl_c_leaves_no_temporary_files(clip, tmp_path):
@@ -185,6 +219,17 @@ def test_the_command_prints_its_url_first_and_ctrl_c_leaves_no_temporary_files(c
     assert len(token) >= 24
     assert request(url)[0] == 200
     assert any(scratch.iterdir())          # the decoded frames
+    # an export lands while the server runs (not when it stops)
+    base, headers = url.split("?")[0], {"X-Token": token}
+    body = {"keyframe": N - 1, "corners": truth(N - 1).tolist(), "fixes": []}
+    assert request(base + "api/track", data=json.dumps(body).encode(), headers=headers, method="POST")[0] == 200
+    assert wait_job(base, headers)["error"] is None
+    assert request(base + "api/export", data=b"{}", headers=headers, method="POST")[0] == 200
+    assert wait_job(base, headers)["error"] is None
+    assert (tmp_path / "clip.track.json").is_file() and not list(tmp_path.glob(".*.part*"))
+    # Ctrl-C while a track runs: the job stops with the server
+    assert request(base + "api/track", data=json.dumps(body).encode(), headers=headers, method="POST")[0] == 200
+    time.sleep(0.3)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err

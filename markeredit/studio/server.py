@@ -18,7 +18,7 @@ from importlib import resources
 from pathlib import Path
 from urllib.parse import parse_qs, unquote, urlsplit
 
-from .session import Session
+from .session import Exists, Session
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,7 @@ class Handler(BaseHTTPRequestHandler):
         self.consumed = True
         length = self.headers.get("Content-Length")
         if length is None or not length.isdigit():
+            self.close_connection = True     # its body is not read: it must not be read as a request
             raise Refused(HTTPStatus.LENGTH_REQUIRED, "the request has no length")
         if int(length) > limit:
             self.close_connection = True
@@ -182,7 +183,10 @@ class Handler(BaseHTTPRequestHandler):
                     "track": {str(i): v for i, v in list(s.track.items())}})
 
     def get_frame(self, rest: list[str], query: dict) -> None:
-        data = self.server.session.frame_jpeg(_index(rest))
+        try:
+            data = self.server.session.frame_jpeg(_index(rest))
+        except LookupError as e:
+            raise Refused(HTTPStatus.NOT_FOUND, str(e)) from None
         if data is None:
             raise Refused(HTTPStatus.NOT_FOUND, "that frame is not decoded yet")
         self._send(HTTPStatus.OK, data, "image/jpeg")
@@ -217,8 +221,11 @@ class Handler(BaseHTTPRequestHandler):
         self._json({"name": self.server.session.set_picture(rest[0], name, data)})
 
     def post_export(self, rest: list[str], query: dict) -> None:
-        self._args()
-        self._json({"job": self.server.session.start_export().view()})
+        replace = self._args().get("replace") is True
+        try:
+            self._json({"job": self.server.session.start_export(replace).view()})
+        except Exists as e:
+            self._json({"error": str(e), "exists": e.names}, HTTPStatus.CONFLICT)
 
     def post_project(self, rest: list[str], query: dict) -> None:
         self._args()

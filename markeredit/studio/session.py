@@ -42,10 +42,24 @@ class Job:
     error: str | None = None
     files: list[str] = field(default_factory=list)
     cancelled: threading.Event = field(default_factory=threading.Event)
+    track: dict[int, dict | None] = field(default_factory=dict)   # a track job's frames so far
 
     def view(self) -> dict:
         return {"kind": self.kind, "total": self.total, "done": self.done, "finished": self.finished,
                 "error": self.error, "files": self.files}
+
+
+class Cancelled(Exception):
+    """Raised inside a job's thread when a newer job replaces it."""
+
+
+class Exists(Exception):
+    """An export would replace files: ``names``."""
+
+    def __init__(self, names: list[str]):
+        super().__init__(f"the export would replace {len(names)} files: {', '.join(names[:4])}"
+                         + (" ..." if len(names) > 4 else ""))
+        self.names = names
 
 
 class Session:
@@ -62,7 +76,8 @@ class Session:
             Project(video=os.path.relpath(video.resolve(), self.folder.resolve()))
         self.lock = threading.Lock()
         self.job: Job | None = None
-        self.track: dict[int, dict] = {}       # frame -> {"corners": (4, 2) list, "homography": (3, 3) list}
+        self.worker: threading.Thread | None = None
+        self.track: dict[int, dict | None] = {}   # frame -> {"corners", "homography"}, None where lost
         self.marker: np.ndarray | None = None
         self.decoded = 0
         (scratch / "frames").mkdir()
@@ -88,9 +103,12 @@ class Session:
             frames.close()
 
     def frame_jpeg(self, i: int) -> bytes | None:
-        """Frame ``i`` as JPEG bytes, or None while it is not decoded yet."""
+        """Frame ``i`` as JPEG bytes, or None while it is not decoded yet; LookupError for a
+        frame the video does not have."""
+        if not 0 <= i < self.info.frames:
+            raise LookupError(f"no frame {i}: the video has {self.info.frames}")
         path = self.scratch / "frames" / f"{i:06d}.jpg"
-        return path.read_bytes() if 0 <= i < self.info.frames and path.is_file() else None
+        return path.read_bytes() if path.is_file() else None
 
     def frame(self, i: int) -> np.ndarray | None:
         data = self.frame_jpeg(i)
@@ -104,7 +122,8 @@ class Session:
 
     def start_track(self, keyframe: int, corners, fixes: list[dict]) -> Job:
         """Track from ``corners`` in ``keyframe``, with ``fixes`` (``[{"frame", "corners"}]``),
-        in the background; a running job is stopped first."""
+        in the background; a running job is stopped first. Nothing changes when the request
+        is refused."""
         from ..pipeline import frame_at, track_states
 
         project = Project(**{**self.project.__dict__, "keyframe": keyframe, "corners": corners, "fixes": fixes})
@@ -116,22 +135,24 @@ class Session:
         for f in fixes:
             if not f["frame"] < self.info.frames:
                 raise ValueError(f"the fix at frame {f['frame']} is outside the video's {self.info.frames} frames")
+            if f["frame"] == keyframe:
+                raise ValueError(f"frame {keyframe} is the keyframe: move its corners there instead of fixing it")
+        taken = marker_from_corners(frame_at(self.video, keyframe), np.array(corners, np.float64))
+        matcher = self.load_matcher(project.method)
         self.cancel()
         job = Job("track", self.info.frames)
-        self.job, self.track = job, {}
-        self.project = project
-        taken = marker_from_corners(frame_at(self.video, keyframe), np.array(corners, np.float64))
-        self.marker = taken.marker
+        self.job, self.track, self.project, self.marker = job, job.track, project, taken.marker
         keys = self._keys(taken.marker.shape[:2], taken.homography)
-        matcher = self.load_matcher(project.method)
+        hm, wm = taken.marker.shape[:2]
 
         def record(i: int, states: list[TrackState]) -> None:
+            if job.cancelled.is_set():
+                raise Cancelled
             s = states[0]
-            hm, wm = taken.marker.shape[:2]
-            corners_i = s.corners if s.corners is not None else (
-                marker_corners(s.homography, hm, wm) if s.visible else None)
-            self.track[i] = None if not s.visible else {"corners": np.round(corners_i, 3).tolist(),
-                                                        "homography": s.homography.tolist()}
+            corners_i = s.corners if s.corners is not None else marker_corners(s.homography, hm, wm) \
+                if s.visible else None
+            job.track[i] = None if not s.visible else {"corners": np.round(corners_i, 3).tolist(),
+                                                       "homography": s.homography.tolist()}
             job.done += 1
 
         def run() -> None:
@@ -139,23 +160,27 @@ class Session:
                 states = track_states(self.video, [taken.marker], matcher, keys=keys, on_back=record)
                 try:
                     for i, st in enumerate(states):
-                        if job.cancelled.is_set():
-                            return
-                        if i not in self.track:
+                        if i not in job.track:
                             record(i, st)
                 finally:
                     states.close()
+            except Cancelled:
+                pass
             except Exception as e:   # noqa: BLE001 - shown on the page, the server goes on
                 job.error = str(e).splitlines()[0] if str(e) else type(e).__name__
             finally:
                 job.finished = True
 
-        threading.Thread(target=run, daemon=True, name="studio-track").start()
+        self.worker = threading.Thread(target=run, daemon=True, name="studio-track")
+        self.worker.start()
         return job
 
     def cancel(self) -> None:
+        """Stop a running job and wait for its thread."""
         if self.job is not None and not self.job.finished:
             self.job.cancelled.set()
+        if self.worker is not None:
+            self.worker.join(timeout=120)
 
     # --- pictures -------------------------------------------------------------------------
 
@@ -222,10 +247,10 @@ class Session:
 
     # --- exports --------------------------------------------------------------------------
 
-    def start_export(self) -> Job:
+    def start_export(self, replace: bool = False) -> Job:
         """The CLI's files of the current track in the project's folder, in the background:
         the track file, After Effects, Nuke and STMap exports, the report, and the insert-ad
-        video when an ad is loaded."""
+        video when an ad is loaded. ``Exists`` unless ``replace`` where such files are there."""
         from ..pipeline import insert_ad, save_track
 
         if self.marker is None or self.project.corners is None:
@@ -233,9 +258,13 @@ class Session:
         if self.job is not None and not self.job.finished:
             raise ValueError("a job is running: wait for it to end")
         stem = self.video.stem
+        there = [n for n in self._outputs() if n.startswith((f"{stem}.track", f"{stem}.report.", f"{stem}.insert."))]
+        if there and not replace:
+            raise Exists(there)
         track_file = self.folder / f"{stem}.track.json"
         ad = self._picture("ad")
-        job = Job("export", self.info.frames * (2 if ad is not None else 1) + 2 * self.project.keyframe)
+        one = self.info.frames + self.project.keyframe      # a pass: the backward frames, then all
+        job = Job("export", one * (2 if ad is not None else 1))
         self.job = job
         taken = marker_from_corners(self.frame_exact(self.project.keyframe), np.array(self.project.corners))
         keys = self._keys(taken.marker.shape[:2], taken.homography)
@@ -262,18 +291,21 @@ class Session:
                     insert_ad(self.video, [taken.marker], [ad], self.folder / f"{stem}.insert.mp4", matcher,
                               run=run_opts, keys=keys)
                 job.files = self._outputs()
+                job.done = job.total
             except Exception as e:   # noqa: BLE001 - shown on the page, the server goes on
                 job.error = str(e).splitlines()[0] if str(e) else type(e).__name__
             finally:
                 job.finished = True
 
-        threading.Thread(target=run, daemon=True, name="studio-export").start()
+        self.worker = threading.Thread(target=run, daemon=True, name="studio-export")
+        self.worker.start()
         return job
 
     def _outputs(self) -> list[str]:
         """The project's files in its folder (the video aside), an image sequence by its first."""
         names = sorted(p.name for p in self.folder.iterdir()
-                       if p.name.startswith(f"{self.video.stem}.") and p.name != self.video.name)
+                       if p.name.startswith(f"{self.video.stem}.") and p.name != self.video.name
+                       and p.is_file() and not p.is_symlink())
         return [n for n in names if not re.search(r"\.(?!0*1\.)\d{4,}\.\w+$", n)]
 
     def frame_exact(self, i: int) -> np.ndarray:
@@ -286,6 +318,8 @@ class Session:
         self.project.save(self.project_path)
 
     def close(self) -> None:
+        """Stop the decoding and a running job, and wait for their threads: native code left
+        running while the interpreter exits aborts it."""
         self.stop.set()
         self.cancel()
-        self.decoder.join(timeout=10)
+        self.decoder.join(timeout=30)

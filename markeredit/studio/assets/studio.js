@@ -173,7 +173,10 @@ document.addEventListener("keydown", (ev) => {
   if (ev.key === "ArrowLeft") { show(frame - step); ev.preventDefault(); }
 });
 $("slider").addEventListener("input", (ev) => show(parseInt(ev.target.value, 10)));
-$("set-key").addEventListener("click", () => { keyframe = frame; corners = []; fixes = {}; track = {}; say("click the marker's 4 corners"); draw(); });
+$("set-key").addEventListener("click", () => {
+  if ((corners.length || Object.keys(fixes).length) && !confirm("Start again on this frame? Its corners and the fixes are dropped.")) return;
+  keyframe = frame; corners = []; fixes = {}; track = {}; say("click the marker's 4 corners"); draw();
+});
 $("clear").addEventListener("click", () => { if (frame === keyframe) corners = []; else delete fixes[frame]; draw(); });
 $("clear-fixes").addEventListener("click", () => { fixes = {}; draw(); });
 $("preview").addEventListener("change", (ev) => { preview = ev.target.value; show(frame); });
@@ -183,9 +186,17 @@ $("track").addEventListener("click", async () => {
   const body = { keyframe, corners, fixes: Object.entries(fixes).map(([f, c]) => ({ frame: parseInt(f, 10), corners: c })) };
   try { await api("api/track", { method: "POST", body: JSON.stringify(body) }); ok(); watch(); } catch (e) { fail(e); }
 });
-$("export").addEventListener("click", async () => {
-  try { await api("api/export", { method: "POST", body: "{}" }); ok(); watch(); } catch (e) { fail(e); }
-});
+async function exportAll(replace) {
+  const r = await fetch("api/export", { method: "POST", headers: { "X-Token": token }, body: JSON.stringify({ replace }) });
+  const body = await r.json();
+  if (r.status === 409 && !replace) {
+    if (confirm(`${body.error}. Replace them?`)) return exportAll(true);
+    return;
+  }
+  if (!r.ok) throw new Error(body.error || r.statusText);
+  ok(); watch();
+}
+$("export").addEventListener("click", () => exportAll(false).catch(fail));
 $("save").addEventListener("click", async () => {
   try { const r = await api("api/project", { method: "POST", body: "{}" }); say(`saved ${r.file}`); ok(); } catch (e) { fail(e); }
 });
