@@ -234,32 +234,36 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
 
     carry: list[dict[int, np.ndarray]] = [{} for _ in markers]   # fix -> its correction, marker pixels
 
+    def surface(s: TrackState, hw: tuple[int, int]) -> np.ndarray:
+        """A state's outer corners ``(4, 2)``: the surface's own where measured (a bent
+        marker's), else its homography's."""
+        return s.corners if s.corners is not None else marker_corners(s.homography, *hw)
+
     def correction(k: int, f: int, frame: np.ndarray) -> np.ndarray:
-        """Where the fix puts the marker's corners, in marker pixels, against where the frame
-        itself shows them, followed from the fix: the user's correction of what the image
-        says, carried into the re-locked frames around it so that they meet the fix
-        without a jump. ``(4, 2)`` offsets of the marker's outer corners."""
+        """How far the fix puts the marker's corners from where the frame itself shows them,
+        followed from the fix, in marker pixels (through the frame's homography): the user's
+        correction of what the image says, carried into the re-locked frames around it so
+        that they meet the fix without a jump. ``(4, 2)`` offsets of the outer corners."""
         probe = MarkerTracker(matcher, markers[k], fps, config, shown=True, start=f)
         probe.seed(fixes[k][f])
         s = probe.update(frame)
-        hm, wm = markers[k].shape[:2]
-        outline = marker_corners(np.eye(3), hm, wm)
+        hw = markers[k].shape[:2]
         if not s.visible:
             return np.zeros((4, 2))
-        return apply_homography(np.linalg.inv(s.homography), marker_corners(fixes[k][f], hm, wm)) - outline
+        back = np.linalg.inv(s.homography)
+        return apply_homography(back, marker_corners(fixes[k][f], *hw)) - apply_homography(back, surface(s, hw))
 
     def carried(k: int, f: int, s: TrackState, weight: float) -> TrackState:
         """A re-locked state moved by ``weight`` of fix f's correction."""
         if not s.visible or weight <= 0 or not np.abs(carry[k][f]).max() > 1e-6:
             return s
-        hm, wm = markers[k].shape[:2]
-        outline = marker_corners(np.eye(3), hm, wm)
-        now = apply_homography(s.homography, outline)
-        to = apply_homography(s.homography, outline + weight * carry[k][f])
+        hw = markers[k].shape[:2]
+        now = surface(s, hw)
+        back = np.linalg.inv(s.homography)
+        to = apply_homography(s.homography, apply_homography(back, now) + weight * carry[k][f])
         D = cv2.getPerspectiveTransform(now.astype(np.float32), to.astype(np.float32))
         H = D @ s.homography
-        corners = apply_homography(D, s.corners) if s.corners is not None else None
-        return replace(s, homography=H / H[2, 2], corners=corners,
+        return replace(s, homography=H / H[2, 2], corners=to if s.corners is not None else None,
                        map=None if s.map is None else apply_homography(D, s.map).astype(np.float32))
 
     def finish(k: int) -> None:
