@@ -229,8 +229,22 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         return at[0] if at else None
 
     def tracker(k: int, f: int, step: int) -> MarkerTracker:
-        return MarkerTracker(matcher, markers[k], fps, config, shown=True, start=f, step=step,
-                             placed={f: fixes[k][f]})
+        return MarkerTracker(matcher, markers[k], fps, config, shown=True, start=f, step=step)
+
+    fixed: list[dict[int, TrackState]] = [{} for _ in markers]   # fix -> the state placed there
+
+    def placed(k: int, f: int, b: TrackState) -> TrackState:
+        """The marker at fix f: the fix's corners exactly; where the track saw a bend there
+        (``b``, the frame's own state), that bend moved onto the fix's corners, so that the
+        re-locked frames follow on from a bent surface, not a flat one."""
+        hw = markers[k].shape[:2]
+        target = marker_corners(fixes[k][f], *hw)
+        if not b.visible or b.map is None:
+            return TrackState.placed(f, fixes[k][f])
+        D = cv2.getPerspectiveTransform(surface(b, hw).astype(np.float32), target.astype(np.float32))
+        H = D @ b.homography
+        return TrackState(f, apply_homography(D, b.map).astype(np.float32), b.confidence, H / H[2, 2],
+                          visible=True, alpha=1.0, mean_confidence=1.0, corners=target, exact=True)
 
     carry: list[dict[int, np.ndarray]] = [{} for _ in markers]   # fix -> its correction, marker pixels
 
@@ -245,7 +259,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         correction of what the image says, carried into the re-locked frames around it so
         that they meet the fix without a jump. ``(4, 2)`` offsets of the outer corners."""
         probe = MarkerTracker(matcher, markers[k], fps, config, shown=True, start=f)
-        probe.seed(fixes[k][f])
+        probe.seed(fixed[k][f].homography, fixed[k][f].map)
         s = probe.update(frame)
         hw = markers[k].shape[:2]
         if not s.visible:
@@ -290,7 +304,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         out = []
         for k, b in enumerate(states):
             if j in fixes[k]:
-                out.append(TrackState.placed(j, fixes[k][j]))
+                out.append(fixed[k][j])
                 continue
             if b.exact:           # the keyframe's placement
                 out.append(b)
@@ -317,6 +331,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
             if i in order[k]:
                 finish(k)
             if i in fixes[k]:
+                fixed[k][i] = placed(k, i, states[k])
                 carry[k][i] = correction(k, i, frame)
                 # backward from the fix, over the frames waiting here, never past the last fix
                 p = fix_before(k, i - 1)
@@ -325,7 +340,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
                 t = tracker(k, i, -1)
                 sm = smoother(t, config)
                 for j, fr in [(i, frame), *back]:
-                    for jj, s in sm.push(j, t.update(fr), fr):
+                    for jj, s in sm.push(j, t.place(fixed[k][i]) if j == i else t.update(fr), fr):
                         if jj != i:
                             bwd[k][jj] = s
                 for jj, s in sm.flush():
@@ -336,7 +351,7 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
             if running[k] is not None:
                 f, t, sm = running[k]
                 if i - f < W:
-                    for j, s in sm.push(i, t.update(frame), frame):
+                    for j, s in sm.push(i, t.place(fixed[k][f]) if i == f else t.update(frame), frame):
                         if j != f:
                             fwd[k][j] = s
                 if i - f >= W - 1:

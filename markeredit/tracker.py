@@ -296,12 +296,22 @@ class MarkerTracker:
         self.seed(H)
         return TrackState.placed(self.index, H)
 
-    def seed(self, H: np.ndarray) -> None:
-        """Follow on from the known placement ``H`` ``(3, 3)`` of the marker in the frame just
-        before the next one, as if it had been tracked there."""
+    def seed(self, H: np.ndarray, m: np.ndarray | None = None) -> None:
+        """Follow on from the known placement ``H`` ``(3, 3)`` (and dense map ``m``, a bent
+        marker's; None: the homography's) of the marker in the frame just before the next one,
+        as if it had been tracked there."""
         hm, wm = self.marker.shape[:2]
-        c = Correspondence(homography_map(H, hm, wm).astype(np.float32), np.ones((hm, wm), np.float32), H)
+        m = homography_map(H, hm, wm) if m is None else m
+        c = Correspondence(m.astype(np.float32), np.ones((hm, wm), np.float32), H)
         self.prev, self.last, self.alpha = c, (self.index, c), 1.0
+
+    def place(self, s: TrackState) -> TrackState:
+        """The next frame's state is known (a fix's, with the bend the track saw there): take
+        it as it is, and follow on from it."""
+        self.index += self.step
+        self.first = False
+        self.seed(s.homography, s.map)
+        return replace(s, index=self.index)
 
     def update(self, frame: np.ndarray) -> TrackState:
         """Track the marker into the next frame."""
