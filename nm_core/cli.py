@@ -417,6 +417,7 @@ def dispatch(prog: str, parser: argparse.ArgumentParser, commands: dict, argv: l
                     code = commands[args.command](args)
                     landing.enter_context(_signals_ignored())
         except KeyboardInterrupt:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)   # stopping: a second press changes nothing
             log.error("interrupted", exc_info=verbose)
             return INTERRUPTED
         except Terminated as e:

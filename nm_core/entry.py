@@ -16,6 +16,9 @@ def _on_interrupt(signum, frame):
     if _interrupted:
         return      # already stopping: a second Ctrl-C cutting into the cleanup aborts native code
     _interrupted = True
+    # and a second one is not even seen: the process is stopping, and no Python code has to
+    # run for a later press to be ignored
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
