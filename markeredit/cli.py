@@ -19,6 +19,7 @@ EXAMPLES = """examples:
   markeredit propagate clip.mp4 --marker frame0_edited.png --keyframe 0 -o out.mp4
   markeredit insert-ad clip.mp4 --corners 412,230,741,218,760,690,420,705 --keyframe 36 --ad my_ad.png -o out.mp4
   markeredit track clip.mp4 --marker poster.png -o track.json --fix 120:410,228,738,216,757,688,418,703
+  markeredit studio clip.mp4
   markeredit track clip.mp4 --marker poster.png -o track.json --export ae --export nuke --export stmap --report report.html
 """
 
