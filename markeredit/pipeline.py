@@ -141,16 +141,21 @@ def _check_keys(video, info: VideoInfo, keys: Keys) -> None:
 
 def _clip(video, info: VideoInfo, markers: Sequence[np.ndarray], matcher: Matcher, config: TrackerConfig,
           keys: Keys, folder: Path, stack: contextlib.ExitStack, bar: tqdm, shown: bool = False,
-          decoded: tuple | None = None) -> ClipTracker:
+          decoded: tuple | None = None, on_back=lambda i, states: None) -> ClipTracker:
     """The whole clip's tracker, its backward pass from the keyframe done (``bar`` counting
-    its frames): its ``step`` is the tracking step, frames in, ``(frame, [each marker's
-    smoothed state])`` out, in order. decoded: ``timeline.frames_before``'s answer, where the
-    caller has it already."""
+    its frames, ``on_back(index, states)`` called with each): its ``step`` is the tracking
+    step, frames in, ``(frame, [each marker's smoothed state])`` out, in order. decoded:
+    ``timeline.frames_before``'s answer, where the caller has it already."""
     clip = ClipTracker(markers, matcher, info.fps, folder, config, keys, shown=shown)
     stack.callback(clip.close)
+
+    def back(i: int, states: list[TrackState]) -> None:
+        bar.update(1)
+        on_back(i, states)
+
     if keys.keyframe:
         key, before = decoded or frames_before(video, keys.keyframe, folder, stack)
-        clip.backward(key, before, lambda i, states: bar.update(1))
+        clip.backward(key, before, back)
     return clip
 
 
@@ -179,15 +184,7 @@ def track_states(video: str | os.PathLike, markers: Sequence[np.ndarray], matche
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
         bar = stack.enter_context(tqdm(total=info.frames + keys.keyframe, desc="track", unit="frame",
                                        disable=not progress))
-
-        def back(i: int, states: list[TrackState]) -> None:
-            bar.update(1)
-            on_back(i, states)
-
-        clip = ClipTracker(markers, matcher, info.fps, Path(tmp), config, keys)
-        stack.callback(clip.close)
-        if keys.keyframe:
-            clip.backward(*frames_before(video, keys.keyframe, Path(tmp), stack), back)
+        clip = _clip(video, info, markers, matcher, config, keys, Path(tmp), stack, bar, on_back=on_back)
         frames = stack.enter_context(contextlib.closing(read_frames(video)))
         for _, states in clip.step(frames):
             bar.update(1)

@@ -190,7 +190,7 @@ def _blend(picks: list[tuple[float, TrackState]], base: TrackState, marker_hw: t
     D = cv2.getPerspectiveTransform(marker_corners(best.homography, *marker_hw).astype(np.float32),
                                     Hc.astype(np.float32))
     H = D @ best.homography
-    corners = mean(lambda s: s.corners if s.corners is not None else marker_corners(s.homography, *marker_hw))
+    corners = mean(lambda s: s.outer_corners(marker_hw))
     return replace(best, homography=H / H[2, 2],
                    map=None if best.map is None else apply_homography(D, best.map).astype(np.float32),
                    corners=corners, alpha=float(mean(lambda s: s.alpha)),
@@ -241,17 +241,12 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         target = marker_corners(fixes[k][f], *hw)
         if not b.visible or b.map is None:
             return TrackState.placed(f, fixes[k][f])
-        D = cv2.getPerspectiveTransform(surface(b, hw).astype(np.float32), target.astype(np.float32))
+        D = cv2.getPerspectiveTransform(b.outer_corners(hw).astype(np.float32), target.astype(np.float32))
         H = D @ b.homography
         return TrackState(f, apply_homography(D, b.map).astype(np.float32), b.confidence, H / H[2, 2],
                           visible=True, alpha=1.0, mean_confidence=1.0, corners=target, exact=True)
 
     carry: list[dict[int, np.ndarray]] = [{} for _ in markers]   # fix -> its correction, marker pixels
-
-    def surface(s: TrackState, hw: tuple[int, int]) -> np.ndarray:
-        """A state's outer corners ``(4, 2)``: the surface's own where measured (a bent
-        marker's), else its homography's."""
-        return s.corners if s.corners is not None else marker_corners(s.homography, *hw)
 
     def correction(k: int, f: int, frame: np.ndarray) -> np.ndarray:
         """How far the fix puts the marker's corners from where the frame itself shows them,
@@ -265,14 +260,14 @@ def relocked(items: Iterator[tuple[np.ndarray, list[TrackState]]], markers: Sequ
         if not s.visible:
             return np.zeros((4, 2))
         back = np.linalg.inv(s.homography)
-        return apply_homography(back, marker_corners(fixes[k][f], *hw)) - apply_homography(back, surface(s, hw))
+        return apply_homography(back, marker_corners(fixes[k][f], *hw)) - apply_homography(back, s.outer_corners(hw))
 
     def carried(k: int, f: int, s: TrackState, weight: float) -> TrackState:
         """A re-locked state moved by ``weight`` of fix f's correction."""
         if not s.visible or weight <= 0 or not np.abs(carry[k][f]).max() > 1e-6:
             return s
         hw = markers[k].shape[:2]
-        now = surface(s, hw)
+        now = s.outer_corners(hw)
         back = np.linalg.inv(s.homography)
         to = apply_homography(s.homography, apply_homography(back, now) + weight * carry[k][f])
         D = cv2.getPerspectiveTransform(now.astype(np.float32), to.astype(np.float32))

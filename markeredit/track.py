@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nm_core.geometry import homography_map, marker_corners
+from nm_core.geometry import homography_map
 
 from .diskarray import DiskArray
 from .tracker import TrackState
@@ -59,8 +59,7 @@ def frame_record(state: TrackState, fps: float, marker_hw: tuple[int, int]) -> F
     """The track file's record of one frame's state."""
     if not state.visible:
         return FrameTrack(state.index, state.index / fps, False, round(state.mean_confidence, 4), None, None)
-    hm, wm = marker_hw
-    corners = state.corners if state.corners is not None else marker_corners(state.homography, hm, wm)
+    corners = state.outer_corners(marker_hw)
     return FrameTrack(state.index, state.index / fps, True, round(state.mean_confidence, 4),
                       state.homography.tolist(), corners.round(3).tolist())
 

@@ -71,6 +71,11 @@ class TrackState:
     corners: np.ndarray | None = None
     exact: bool = False
 
+    def outer_corners(self, marker_hw: tuple[int, int]) -> np.ndarray:
+        """The marker's outer corners ``(4, 2)`` in the frame: the surface's own where measured
+        (``corners``), else the homography's. For a visible state."""
+        return self.corners if self.corners is not None else marker_corners(self.homography, *marker_hw)
+
     @staticmethod
     def placed(index: int, homography: np.ndarray) -> "TrackState":
         """The marker exactly where ``homography`` puts it, fully shown: a known placement,

@@ -15,7 +15,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nm_core.geometry import marker_corners
 
 from ..anchors import marker_from_corners
 from ..composite import fit_ad
@@ -149,21 +148,27 @@ class Session:
             if job.cancelled.is_set():
                 raise Cancelled
             s = states[0]
-            corners_i = s.corners if s.corners is not None else marker_corners(s.homography, hm, wm) \
-                if s.visible else None
-            job.track[i] = None if not s.visible else {"corners": np.round(corners_i, 3).tolist(),
+            job.track[i] = None if not s.visible else {"corners": np.round(s.outer_corners((hm, wm)), 3).tolist(),
                                                        "homography": s.homography.tolist()}
             job.done += 1
 
+        def work() -> None:
+            states = track_states(self.video, [taken.marker], matcher, keys=keys, on_back=record)
+            try:
+                for i, st in enumerate(states):
+                    if i not in job.track:
+                        record(i, st)
+            finally:
+                states.close()
+
+        return self._run(job, "studio-track", work)
+
+    def _run(self, job: Job, name: str, work) -> Job:
+        """``work()`` for ``job`` in a thread of its own: an error becomes the job's (the page
+        shows it, the server goes on); a newer job's ``Cancelled`` ends it quietly."""
         def run() -> None:
             try:
-                states = track_states(self.video, [taken.marker], matcher, keys=keys, on_back=record)
-                try:
-                    for i, st in enumerate(states):
-                        if i not in job.track:
-                            record(i, st)
-                finally:
-                    states.close()
+                work()
             except Cancelled:
                 pass
             except Exception as e:   # noqa: BLE001 - shown on the page, the server goes on
@@ -171,7 +176,7 @@ class Session:
             finally:
                 job.finished = True
 
-        self.worker = threading.Thread(target=run, daemon=True, name="studio-track")
+        self.worker = threading.Thread(target=run, daemon=True, name=name)
         self.worker.start()
         return job
 
@@ -274,32 +279,25 @@ class Session:
         def progress(done: int, total: int) -> None:
             job.done = base + done
 
-        def run() -> None:
+        def work() -> None:
             nonlocal base
-            try:
-                self.save_project()
-                run_opts = RunOptions(overwrite=True, inputs=(self.video,), on_progress=progress)
-                meta = {"video": str(self.video), "method": matcher.name, "fps": self.info.fps,
-                        "size": [self.info.width, self.info.height], "keyframe": self.project.keyframe,
-                        "corners": [self.project.corners], "fixes": self.project.fixes}
-                files = TrackFiles(track_file, exports=EXPORTS, report=self.folder / f"{stem}.report.html")
-                save_track(self.video, [taken.marker], matcher, files, meta, names=["corners"], run=run_opts,
-                           keys=keys)
-                job.files = self._outputs()
-                if ad is not None:
-                    base = job.done
-                    insert_ad(self.video, [taken.marker], [ad], self.folder / f"{stem}.insert.mp4", matcher,
-                              run=run_opts, keys=keys)
-                job.files = self._outputs()
-                job.done = job.total
-            except Exception as e:   # noqa: BLE001 - shown on the page, the server goes on
-                job.error = str(e).splitlines()[0] if str(e) else type(e).__name__
-            finally:
-                job.finished = True
+            self.save_project()
+            run_opts = RunOptions(overwrite=True, inputs=(self.video,), on_progress=progress)
+            meta = {"video": str(self.video), "method": matcher.name, "fps": self.info.fps,
+                    "size": [self.info.width, self.info.height], "keyframe": self.project.keyframe,
+                    "corners": [self.project.corners], "fixes": self.project.fixes}
+            files = TrackFiles(track_file, exports=EXPORTS, report=self.folder / f"{stem}.report.html")
+            save_track(self.video, [taken.marker], matcher, files, meta, names=["corners"], run=run_opts,
+                       keys=keys)
+            job.files = self._outputs()
+            if ad is not None:
+                base = job.done
+                insert_ad(self.video, [taken.marker], [ad], self.folder / f"{stem}.insert.mp4", matcher,
+                          run=run_opts, keys=keys)
+            job.files = self._outputs()
+            job.done = job.total
 
-        self.worker = threading.Thread(target=run, daemon=True, name="studio-export")
-        self.worker.start()
-        return job
+        return self._run(job, "studio-export", work)
 
     def _outputs(self) -> list[str]:
         """The project's files in its folder (the video aside), an image sequence by its first."""
