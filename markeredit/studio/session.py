@@ -256,7 +256,7 @@ class Session:
         """The CLI's files of the current track in the project's folder, in the background:
         the track file, After Effects, Nuke and STMap exports, the report, and the insert-ad
         video when an ad is loaded. ``Exists`` unless ``replace`` where such files are there."""
-        from ..pipeline import insert_ad, save_track
+        from ..pipeline import frame_at, insert_ad, save_track
 
         if self.marker is None or self.project.corners is None:
             raise ValueError("track first")
@@ -269,11 +269,12 @@ class Session:
         track_file = self.folder / f"{stem}.track.json"
         ad = self._picture("ad")
         one = self.info.frames + self.project.keyframe      # a pass: the backward frames, then all
-        job = Job("export", one * (2 if ad is not None else 1))
-        self.job = job
-        taken = marker_from_corners(self.frame_exact(self.project.keyframe), np.array(self.project.corners))
+        taken = marker_from_corners(frame_at(self.video, self.project.keyframe), np.array(self.project.corners))
         keys = self._keys(taken.marker.shape[:2], taken.homography)
         matcher = self.load_matcher(self.project.method)
+        # the job last: a request refused above leaves no job that never ends
+        job = Job("export", one * (2 if ad is not None else 1))
+        self.job = job
         base = job.done
 
         def progress(done: int, total: int) -> None:
@@ -305,12 +306,6 @@ class Session:
                        if p.name.startswith(f"{self.video.stem}.") and p.name != self.video.name
                        and p.is_file() and not p.is_symlink())
         return [n for n in names if not re.search(r"\.(?!0*1\.)\d{4,}\.\w+$", n)]
-
-    def frame_exact(self, i: int) -> np.ndarray:
-        """Frame ``i`` as the video has it (not the JPEG the page shows)."""
-        from ..pipeline import frame_at
-
-        return frame_at(self.video, i)
 
     def save_project(self) -> None:
         self.project.save(self.project_path)
