@@ -436,6 +436,36 @@ def test_ctrl_c_at_any_moment_exits_130_in_one_line_or_the_run_lands_whole(clip,
     assert stopped >= 3, stopped
 
 
+@pytest.mark.parametrize("where", ["weakref-callback", "exec-string"])
+def test_a_ctrl_c_that_python_would_drop_still_stops_the_command(tmp_path, where):
+    """Ctrl-C landing where Python cannot raise it on (a weakref callback, as importlib's
+    module locks have) or inside code run by exec() of a string (as dataclasses build their
+    methods): the command still stops with 130 and one line, and says nothing else."""
+    body = {"weakref-callback": """
+class A: pass
+a = A()
+def cb(ref):
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(1000): pass      # the interrupt is raised here, inside the callback
+ref = weakref.ref(a, cb)
+del a
+""", "exec-string": """
+exec("os.kill(os.getpid(), signal.SIGINT)\\nfor _ in range(1000): pass")
+"""}[where]
+    (tmp_path / "stops.py").write_text("import os, signal, time, weakref\n" + body + """
+for _ in range(100):
+    time.sleep(0.01)
+def main():
+    print("ran to the end")
+    return 0
+""")
+    # run as the console commands are, with -m (``python -c`` exits by another path)
+    (tmp_path / "x.py").write_text("import sys\nfrom nm_core.entry import run\nsys.exit(run('x', 'stops'))\n")
+    r = subprocess.run([sys.executable, "-m", "x"], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert (r.returncode, r.stderr, r.stdout) == (130, "x: error: interrupted\n", "")
+
+
 # ---------------------------------------------------------------------------- training
 def test_train_refuses_no_steps_and_a_missing_checkpoint(tmp_path):
     for steps in (0, -3):
