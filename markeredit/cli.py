@@ -85,11 +85,32 @@ def _debug(p: argparse.ArgumentParser) -> None:
                    "outline, confidence, occlusion matte, frame number")
 
 
-def _export(p: argparse.ArgumentParser, beside: str) -> None:
-    p.add_argument("--export", action="append", choices=EXPORTS, default=[],
+def _export(p: argparse.ArgumentParser, beside: str, camera: bool = False) -> None:
+    kinds = EXPORTS if camera else tuple(f for f in EXPORTS if f != "camera")
+    also = (", camera (the camera solved from the marker: a .camera.json file, and a Blender script, a "
+            "Nuke Camera node and an After Effects script that build it)") if camera else ""
+    p.add_argument("--export", action="append", choices=kinds, default=[],
                    help=f"also write files for compositing apps, beside {beside} and named after it: ae "
                         "(After Effects corner pin), nuke (CornerPin2D), stmap (STMap sequence), matte "
-                        "(occlusion matte sequence); repeat for several")
+                        f"(occlusion matte sequence){also}; repeat for several")
+    if camera:
+        p.add_argument("--focal", type=_positive, help="the camera's focal length in pixels, for --export camera "
+                       "(default: told from the clip's perspective)")
+        p.add_argument("--focal-mm", type=_positive, help="the focal length in mm, with --sensor-mm (in place "
+                       "of --focal)")
+        p.add_argument("--sensor-mm", type=_positive, help="the width in mm of the sensor area the frame shows")
+        p.add_argument("--marker-width", type=_positive, default=1.0,
+                       help="the marker's width in the camera's world units (default 1)")
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
 
 
 def _fixes(p: argparse.ArgumentParser) -> None:
@@ -157,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--report", help="also write an HTML report of the track (plots, worst frames)")
     _footage(t)
     _debug(t)
-    _export(t, "the track file")
+    _export(t, "the track file", camera=True)
     _common(t)
 
     a = sub.add_parser("insert-ad", help="replace the marker by another picture in every frame",
@@ -400,6 +421,20 @@ def _render_options(a):
                          motion_blur=a.motion_blur == "on", grain=a.grain == "on", judge=judge)
 
 
+def _camera(a, width: int):
+    """How --export camera solves the camera, from the options."""
+    from .camera import CameraConfig
+
+    if (a.focal_mm is None) != (a.sensor_mm is None):
+        raise ValueError("--focal-mm and --sensor-mm go together (or give --focal in pixels)")
+    if a.focal is not None and a.focal_mm is not None:
+        raise ValueError("give --focal or --focal-mm with --sensor-mm, not both")
+    if "camera" not in a.export and (a.focal, a.focal_mm, a.marker_width) != (None, None, 1.0):
+        raise ValueError("--focal, --focal-mm, --sensor-mm and --marker-width are for --export camera")
+    focal = a.focal if a.focal_mm is None else a.focal_mm / a.sensor_mm * width
+    return CameraConfig(focal=focal, marker_width=a.marker_width)
+
+
 def _exports(a) -> tuple[str, ...]:
     return tuple(dict.fromkeys(a.export))   # each format once, in the order asked
 
@@ -434,7 +469,7 @@ def cmd_track(a) -> int:
             "convention": "pixel centres at integer coordinates, x right, y down; "
                           "homography maps marker pixels to frame pixels", **m.meta}
     files = TrackFiles(a.output, csv=a.csv, maps=a.maps, stride=a.stride, debug=a.debug,
-                       exports=_exports(a), report=a.report)
+                       exports=_exports(a), report=a.report, camera=_camera(a, w))
     inputs = (*(a.marker or ()), *_fix_files(a))
     run = _run_options(a, (a.video, *inputs) if photo else inputs)
     with landing_with(list(zip(a.marker_out or (), m.pictures)), run):

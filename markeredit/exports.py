@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import os
 import re
 import tempfile
@@ -22,12 +23,17 @@ import cv2
 import numpy as np
 
 from nm_core.geometry import OFF_IMAGE, homography_map, marker_corners
+from nm_core.images import save_image
 from nm_core.outputs import (OutputError, OutputGroup, atomic_output, check_output, check_outputs,
                              check_writable, current_umask, output_group, remove_stale_parts)
 
+from .camera import CameraConfig, Sighting, solve_camera
+from .camera_export import camera_files
 from .track import FrameTrack
 
-FORMATS = ("ae", "nuke", "stmap", "matte")
+log = logging.getLogger(__name__)
+
+FORMATS = ("ae", "nuke", "stmap", "matte", "camera")
 DIGITS = 4                    # frame numbers of a sequence: track_stmap.0001.exr
 PNG16 = 65535                 # full scale of a 16-bit PNG
 DECIMALS = 4                  # of the corner positions written as text (0.0001 px)
@@ -459,7 +465,17 @@ def _paths(base: Path, fmt: str, tag: str, suffix: str) -> list[Path]:
     return {"ae": [base.with_name(f"{base.stem}_ae{tag}.txt"), base.with_name(f"{base.stem}_ae{tag}.jsx")],
             "nuke": [base.with_name(f"{base.stem}{tag}.nk")],
             "stmap": [base.with_name(f"{base.stem}_stmap{tag}{seq}{suffix}")],
-            "matte": [base.with_name(f"{base.stem}_matte{tag}{seq}.png")]}[fmt]
+            "matte": [base.with_name(f"{base.stem}_matte{tag}{seq}.png")],
+            "camera": [base.with_name(f"{base.stem}{tag}.camera.json"), *_camera_paths(base, tag)]}[fmt]
+
+
+def _camera_paths(base: Path, tag: str) -> list[Path]:
+    """The camera's files for the apps, after its JSON: Blender script, Nuke node, After Effects
+    script, and the marker's picture they texture the marker with (in ``CAMERA_KINDS`` order)."""
+    return [base.with_name(f"{base.stem}_camera{tag}{end}") for end in ("_blender.py", ".nk", ".jsx", "_marker.png")]
+
+
+CAMERA_KINDS = ("json", "blender", "nuke", "ae")   # the texts of camera_export.camera_files, in file order
 
 
 def _files(base: Path, fmts: frozenset[str], n_markers: int, stmap: str) -> dict[tuple[str, int], list[Path]]:
@@ -472,9 +488,10 @@ def export_paths(base: str | os.PathLike, formats: Iterable[str], n_markers: int
                  stmap: str = "auto") -> list[Path]:
     """The files the exports of ``formats`` write beside ``base`` (the track file, whose stem
     names them): ``track_ae.txt`` and ``track_ae.jsx``, ``track.nk``, ``track_stmap.%04d.exr``
-    (or ``.png``, see ``stmap``: "auto", "exr" or "png"), ``track_matte.%04d.png``; ``_m{k}``
-    after the kind for marker k when there are several. Sequences are given as their %04d
-    pattern."""
+    (or ``.png``, see ``stmap``: "auto", "exr" or "png"), ``track_matte.%04d.png``,
+    ``track.camera.json`` with ``track_camera_blender.py``, ``track_camera.nk``,
+    ``track_camera.jsx`` and ``track_camera_marker.png``; ``_m{k}`` after the kind for marker k
+    when there are several. Sequences are given as their %04d pattern."""
     return [p for ps in _files(Path(base), check_formats(formats), n_markers, stmap).values() for p in ps]
 
 
@@ -501,12 +518,14 @@ class MarkerFrame:
     [0, 1], the marker's visibility; ``matte`` float ``(H, W)`` in [0, 1], the occlusion matte
     (1: something covers the marker). Left out, coords and alpha come from the track's
     homography (``homography_coords``; none where the marker was not found) and the matte is
-    0 (nothing measured covering it)."""
+    0 (nothing measured covering it). ``sighting``: what the camera export fits its pose to
+    (``camera.Sighting``), the track's homography where left out."""
 
     track: FrameTrack
     coords: np.ndarray | None = None
     alpha: np.ndarray | None = None
     matte: np.ndarray | None = None
+    sighting: Sighting | None = None    # the dense points the camera is fitted to (else the homography's)
 
 
 class Exports:
@@ -522,12 +541,19 @@ class Exports:
     index + ``first_frame``; ``stmap`` picks the STMap files' type ("auto": EXR where it can be
     written, else 16-bit PNG). Every output is checked at construction, before any work; with
     ``overwrite``, the frames of an older sequence that this one does not replace are removed
-    once it has landed (inside an enclosing group: when this one finishes)."""
+    once it has landed (inside an enclosing group: when this one finishes). The camera export
+    is solved from the whole track when it finishes (``camera``: how; ``pictures``: the markers'
+    pictures, which its files texture the marker with)."""
 
     def __init__(self, base: str | os.PathLike, formats: Iterable[str], fps: float, frame_size: tuple[int, int],
                  marker_sizes: Sequence[tuple[int, int]], names: Sequence[str] | None = None,
-                 overwrite: bool = False, inputs: tuple = (), first_frame: int = 1, stmap: str = "auto"):
+                 overwrite: bool = False, inputs: tuple = (), first_frame: int = 1, stmap: str = "auto",
+                 camera: CameraConfig = CameraConfig(), pictures: Sequence[np.ndarray] | None = None):
         self.formats = check_formats(formats)
+        if "camera" in self.formats and (pictures is None or len(pictures) != len(marker_sizes)):
+            raise ValueError("the camera export needs each marker's picture (pictures=)")
+        self.camera, self.pictures = camera, list(pictures) if pictures is not None else None
+        self.sightings: list[list[Sighting]] = [[] for _ in marker_sizes]
         self.fps, self.frame_size, self.first_frame = fps, tuple(frame_size), first_frame
         self.marker_sizes = [tuple(s) for s in marker_sizes]
         self.names = list(names or [f"marker {k}" for k in range(len(self.marker_sizes))])
@@ -561,6 +587,9 @@ class Exports:
         self._last = index
         for k, (m, seqs) in enumerate(zip(per_marker, self._sequences)):
             self.tracks[k].append(m.track)
+            if "camera" in self.formats:
+                H = np.asarray(m.track.homography, np.float64) if m.track.visible else None
+                self.sightings[k].append(Sighting(index, H) if m.sighting is None or H is None else m.sighting)
             wm, hm = self.marker_sizes[k]
             coords, alpha = m.coords, m.alpha
             if coords is None and ("stmap" in seqs or (alpha is None and m.matte is None and seqs)):
@@ -590,9 +619,26 @@ class Exports:
             if "nuke" in self.formats:
                 texts.append((self._files["nuke", k][0],
                               nuke_corner_pin(tr, self.frame_size, size, self.first_frame, name)))
+            if "camera" in self.formats:
+                texts += self._camera_texts(k)
             for path, text in texts:
                 with atomic_output(path, inputs=self.inputs, overwrite=self.overwrite) as t:
                     t.write_text(text)
+
+    def _camera_texts(self, k: int) -> list[tuple[Path, str]]:
+        """Marker k's camera, solved over the whole track: its files' texts (the marker's
+        picture, which they texture the marker with, is written here)."""
+        w, h = self.frame_size
+        cam = solve_camera(self.sightings[k], w, h, self.fps, self.marker_sizes[k], self.camera)
+        if cam.focal_source == "default":
+            log.warning(f"{self.names[k]}: too little perspective in the clip to tell the focal length; the "
+                        f"camera has a {self.camera.default_fov:g} degree field of view across the frame "
+                        f"(--focal sets it)")
+        paths = self._files["camera", k]
+        with atomic_output(paths[-1], inputs=self.inputs, overwrite=self.overwrite) as t:
+            save_image(t, self.pictures[k])
+        texts = camera_files(cam, self.names[k], paths[-1].name)
+        return [(p, texts[kind]) for p, kind in zip(paths, CAMERA_KINDS)]
 
     def finish(self) -> list[Path]:
         """Write the corner pins and land every output; returns ``outputs`` (the files, and the

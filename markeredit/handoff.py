@@ -6,14 +6,17 @@ import contextlib
 import heapq
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 
 import cv2
 import numpy as np
 
+from .camera import CameraConfig, Sighting
 from .composite import Composited
 from .exports import Exports, MarkerFrame
 from .report import THUMB_WIDTH, corner_gap
 from .track import FrameTrack
+from .tracker import TrackState
 
 WORST_SHOWN = 6   # frames the report shows as thumbnails
 LOST = 1000.0     # a lost marker's badness: worse than anything a found one can show
@@ -36,12 +39,13 @@ def badness(track: FrameTrack, marker_hw: tuple[int, int], coverage: float,
 
 def open_exports(base: str | os.PathLike, formats: Sequence[str], fps: float, frame_hw: tuple[int, int],
                  markers: Sequence[np.ndarray], names: Sequence[str] | None, inputs: tuple,
-                 overwrite: bool):
-    """An ``Exports`` beside ``base`` for ``formats`` (a null context when there are none)."""
+                 overwrite: bool, camera: CameraConfig = CameraConfig()):
+    """An ``Exports`` beside ``base`` for ``formats`` (a null context when there are none);
+    ``camera``: how the camera export is solved."""
     if not formats:
         return contextlib.nullcontext(None)
     return Exports(base, formats, fps, frame_hw[::-1], [m.shape[1::-1] for m in markers],
-                   names=names, overwrite=overwrite, inputs=inputs)
+                   names=names, overwrite=overwrite, inputs=inputs, camera=camera, pictures=markers)
 
 
 def marker_frame(track: FrameTrack, drawn: Composited | None, frame_hw: tuple[int, int]) -> MarkerFrame:
@@ -62,11 +66,36 @@ def marker_frame(track: FrameTrack, drawn: Composited | None, frame_hw: tuple[in
 
 
 def export_frame(ex: Exports, index: int, tracks: Sequence[FrameTrack], drawn: Sequence[Composited] | None,
-                 frame_hw: tuple[int, int]) -> None:
+                 frame_hw: tuple[int, int], states: Sequence[TrackState] | None = None) -> None:
     """Frame ``index`` into the exports: each marker's track record and, where the formats
-    need a whole frame (STMaps, mattes), what was drawn for it (``marker_frame``)."""
+    need a whole frame (STMaps, mattes), what was drawn for it (``marker_frame``); for the
+    camera, the dense map's confident points of each state (``sighting``)."""
     dense = drawn is not None and bool({"stmap", "matte"} & ex.formats)
-    ex.add(index, [marker_frame(t, drawn[k] if dense else None, frame_hw) for k, t in enumerate(tracks)])
+    records = [marker_frame(t, drawn[k] if dense else None, frame_hw) for k, t in enumerate(tracks)]
+    if states is not None and "camera" in ex.formats:
+        records = [replace(r, sighting=sighting(s)) for r, s in zip(records, states)]
+    ex.add(index, records)
+
+
+CAMERA_GRID = 24         # dense points per marker side that the camera is fitted to
+CAMERA_CONFIDENT = 0.5   # the map's confidence those points need
+
+
+def sighting(state: TrackState) -> Sighting | None:
+    """The camera export's view of one state: a grid of its dense map's confident points, None
+    where it has no map (then the homography stands for it) or is not visible."""
+    if not state.visible or state.map is None or state.confidence is None:
+        return None
+    hm, wm = state.map.shape[:2]
+    ys = np.linspace(0, hm - 1, CAMERA_GRID).round().astype(int)
+    xs = np.linspace(0, wm - 1, CAMERA_GRID).round().astype(int)
+    yy, xx = np.meshgrid(ys, xs, indexing="ij")
+    frame_pts = state.map[yy, xx].reshape(-1, 2).astype(np.float64)
+    keep = (state.confidence[yy, xx].ravel() >= CAMERA_CONFIDENT) & np.isfinite(frame_pts).all(-1)
+    if keep.sum() < CAMERA_GRID:
+        return None
+    marker_pts = np.stack([xx.ravel(), yy.ravel()], -1).astype(np.float64)
+    return Sighting(state.index, state.homography, marker_pts[keep], frame_pts[keep])
 
 
 def matte_coverage(drawn: Composited) -> float:

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from .camera import CameraConfig
+
 if TYPE_CHECKING:
     from .occlusion import Judge
 
@@ -71,7 +73,7 @@ class TrackFiles:
     maps (``.npz``) on a grid of every ``stride``-th marker pixel; debug: the debug view (a
     video, or a picture for a photo); exports: formats for compositing apps
     (``exports.FORMATS``), written beside the track file and named after it; report: the
-    HTML track report."""
+    HTML track report; camera: how the "camera" export is solved."""
 
     track: str | os.PathLike
     csv: str | os.PathLike | None = None
@@ -80,6 +82,7 @@ class TrackFiles:
     debug: str | os.PathLike | None = None
     exports: tuple[str, ...] = ()
     report: str | os.PathLike | None = None
+    camera: CameraConfig = CameraConfig()
 
     @property
     def measured(self) -> bool:

@@ -217,7 +217,7 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher:
         stack.enter_context(output_group())
         dbg = stack.enter_context(_video_out(files.debug, info, ins, run))
         ex = stack.enter_context(open_exports(files.track, files.exports, info.fps, (info.height, info.width),
-                                              markers, names, ins, run.overwrite))
+                                              markers, names, ins, run.overwrite, files.camera))
         maps = MapArchive(Path(tmp), [m.shape[:2] for m in markers], files.stride) if files.maps else None
         if maps is not None:
             stack.callback(maps.close)
@@ -243,7 +243,7 @@ def save_track(video: str | os.PathLike, markers: Sequence[np.ndarray], matcher:
             if dbg is not None:
                 dbg.write(view)
             if ex is not None:
-                export_frame(ex, i, records, measured.drawn if measured else None, frame.shape[:2])
+                export_frame(ex, i, records, measured.drawn if measured else None, frame.shape[:2], states)
             if report is not None:
                 report.add(i, records, measured.drawn, view)
             bar.update(1)
@@ -295,9 +295,10 @@ def save_track_image(image: np.ndarray, markers: Sequence[np.ndarray], matcher: 
     measured = measure.draw(image, states, stack=False) if measure is not None else None
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, output_group(), \
             open_exports(files.track, files.exports, 1.0, image.shape[:2], markers, names, run.inputs,
-                         run.overwrite) as ex:
+                         run.overwrite, files.camera) as ex:
         if ex is not None:
-            export_frame(ex, 0, [tr[0] for tr in tracks], measured.drawn if measured else None, image.shape[:2])
+            export_frame(ex, 0, [tr[0] for tr in tracks], measured.drawn if measured else None, image.shape[:2],
+                         states)
         _write_tracks(files, meta, names, markers, tracks, run.inputs, run.overwrite)
         if files.maps:
             maps = MapArchive(Path(tmp), [m.shape[:2] for m in markers], files.stride)
