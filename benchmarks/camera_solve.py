@@ -12,8 +12,10 @@ clip).
 Per clip, with the focal length estimated from the clip and with it given (``--focal``):
 rotation error (degrees, median and worst frame), translation error (the camera centre's
 error as a share of its distance to the poster, median and worst), the focal length's error,
-and the RMSE of the poster's corners reprojected through the solved camera against their
-true positions (px). The summary rows give the median clip and the worst clip of each.
+the RMSE of the poster's corners reprojected through the solved camera against their true
+positions (px), and the gap between those corners and the track's own (the median frame and
+the worst, px). The summary rows give the median clip and the worst clip of each. The backdrop
+stays still: only the poster's pose is measured.
 """
 from __future__ import annotations
 
@@ -84,10 +86,12 @@ def rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 def score(camera: Path, truth: dict) -> dict:
     cam = json.loads(camera.read_text())
+    tracked = {f["index"]: np.array(f["corners"]) for f in
+               json.loads(camera.with_name("t.json").read_text())["tracks"][0]["frames"] if f["visible"]}
     K = np.array(cam["K"])
     corners = np.array([[0, 0, 0], [1, 0, 0], [1, truth["aspect"], 0], [0, truth["aspect"], 0]])
     centre = np.array([0.5, truth["aspect"] / 2, 0])
-    rot, trans, reproj, lost = [], [], [], 0
+    rot, trans, reproj, gap, lost = [], [], [], [], 0
     for f, R0, t0 in zip(cam["frames"], truth["R"], truth["t"]):
         if not f["visible"]:
             lost += 1
@@ -99,10 +103,12 @@ def score(camera: Path, truth: dict) -> dict:
         p = (corners @ R.T + t) @ K.T
         q = (corners @ R0.T + t0) @ truth["K"].T
         reproj.append(float(np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:] - q[:, :2] / q[:, 2:]) ** 2, -1)))))
+        gap.append(float(np.linalg.norm(p[:, :2] / p[:, 2:] - tracked[f["index"]], axis=1).max()))
     return {"focal_err": 100 * (K[0, 0] / truth["K"][0, 0] - 1), "source": cam["focal_source"],
             "rot_med": float(np.median(rot)), "rot_max": float(np.max(rot)),
             "trans_med": float(np.median(trans)), "trans_max": float(np.max(trans)),
-            "reproj": float(np.sqrt(np.mean(np.square(reproj)))), "lost": lost}
+            "reproj": float(np.sqrt(np.mean(np.square(reproj)))), "gap_med": float(np.median(gap)),
+            "gap_max": float(np.max(gap)), "lost": lost}
 
 
 def track(folder: Path, method: str, focal: float | None) -> Path:
@@ -136,18 +142,20 @@ def main() -> None:
             rows[mode].append(s)
             print(f"clip {k} {mode:9s} f {s['focal']:6.0f} px  focal {s['focal_err']:+6.2f}% ({s['source']})  "
                   f"rot {s['rot_med']:.3f}/{s['rot_max']:.3f} deg  trans {s['trans_med']:.2f}/{s['trans_max']:.2f}%  "
-                  f"reproj {s['reproj']:.3f} px  lost {s['lost']}", flush=True)
+                  f"reproj {s['reproj']:.3f} px  gap {s['gap_med']:.2f}/{s['gap_max']:.2f} px  lost {s['lost']}",
+                  flush=True)
     print(f"\n{a.clips} clips of {a.frames} frames, --method {a.method}; median clip / worst clip\n")
     print("| focal | focal error | rotation, median frame (deg) | rotation, worst frame (deg) | "
-          "translation, median (%) | translation, worst (%) | corner reprojection RMSE (px) | frames lost |")
-    print("|---|---|---|---|---|---|---|---|")
+          "translation, median (%) | translation, worst (%) | corner reprojection RMSE (px) | "
+          "gap to the tracked corners, median / worst frame (px) | frames lost |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for mode, rs in rows.items():
         def both(key, fmt, absval=False):
             v = np.array([abs(r[key]) if absval else r[key] for r in rs])
             return f"{np.median(v):{fmt}} / {v.max():{fmt}}"
         print(f"| {mode} | {both('focal_err', '.2f', True)}% | {both('rot_med', '.3f')} | {both('rot_max', '.3f')} | "
               f"{both('trans_med', '.2f')} | {both('trans_max', '.2f')} | {both('reproj', '.3f')} | "
-              f"{sum(r['lost'] for r in rs)} |")
+              f"{both('gap_med', '.2f')}, {both('gap_max', '.2f')} | {sum(r['lost'] for r in rs)} |")
 
 
 if __name__ == "__main__":
