@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Install, then run the test suite (the long runs marked "slow" are left out).
+# Install, then run the test suite (the runs marked "long" or "slow" are left out by default;
+# -m "not slow" adds the long ones).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh || exit 1

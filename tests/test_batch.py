@@ -127,6 +127,7 @@ def test_a_failed_job_stops_no_other_and_is_reported(first_run):
     assert "5 jobs: 4 ok, 1 failed, 0 skipped" in r.stdout
 
 
+@pytest.mark.long
 def test_a_rerun_skips_the_complete_jobs_and_runs_the_rest(first_run, media):
     path, _ = first_run
     out, logs = path.parent / "out", path.parent / "jobs.logs"
@@ -160,6 +161,7 @@ def test_a_rerun_skips_the_complete_jobs_and_runs_the_rest(first_run, media):
     assert (out / "a_ad.mp4").read_bytes() != before
 
 
+@pytest.mark.long
 def test_every_engine_writes_the_same_bytes(media, tmp_path):
     """One job at a time, two at a time, a Dask cluster the batch starts, one it is given (with
     the jobs as JSONL), and the command run on its own: the same files, byte for byte."""
@@ -239,6 +241,7 @@ def test_the_dask_engine_without_dask_is_one_clean_error(media, tmp_path, monkey
     assert not (tmp_path / "jobs.logs").exists()
 
 
+@pytest.mark.long
 def test_a_marker_never_found_fails_and_its_outputs_are_replaced_on_a_rerun(media, tmp_path):
     """Exit 3 (the marker in no frame): the track is still written, the job counts as failed,
     and a rerun runs it again over its own outputs instead of refusing them."""
@@ -253,6 +256,7 @@ def test_a_marker_never_found_fails_and_its_outputs_are_replaced_on_a_rerun(medi
         assert (tmp_path / "out" / "ok.json").exists()
 
 
+@pytest.mark.long
 def test_a_worker_that_dies_fails_its_own_job_only(media, tmp_path):
     """A worker process killed mid-job (as the out-of-memory killer would): that job is failed,
     and the next one runs in a new worker."""

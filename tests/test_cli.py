@@ -27,6 +27,7 @@ def test_synth_writes_the_pair_format(tiny_set):
     assert json.loads((tiny_set / "synth.json").read_text())["seed"] == 4
 
 
+@pytest.mark.long
 def test_eval_prints_a_table_for_every_method(tiny_set, tmp_path):
     out = tmp_path / "scores.json"
     r = run_cli("nm_core", "eval", tiny_set, "--method", "sift-h,orb-h", "--json", out, "--quiet")

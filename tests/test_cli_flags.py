@@ -69,6 +69,7 @@ def test_grain_adds_the_frames_noise_to_the_ad(clip, tmp_path):  # noqa: F811
     assert on > 0.6 * noise and on > 2.5 * off, (on, off)   # the smooth ad, with the frame's noise
 
 
+@pytest.mark.long
 def test_planar_follows_the_homography_only(clip, tmp_path):  # noqa: F811
     """A poster with a bend: the default follows it, --planar does not."""
     yy, xx = np.mgrid[0:240, 0:320].astype(np.float32)
@@ -129,6 +130,7 @@ def full_run(tmp_path_factory):
     return d
 
 
+@pytest.mark.long
 def test_stop_after_then_resume_on_the_command_line(full_run, tmp_path):
     run = tmp_path / "split"
     r = run_cli("nm_core", "train", "--preset", "tiny", "-o", run, "--steps", 8, "--stop-after", 3, "--quiet")
@@ -142,6 +144,7 @@ def test_stop_after_then_resume_on_the_command_line(full_run, tmp_path):
     assert [json.loads(l)["step"] for l in (run / "log.jsonl").read_text().splitlines()] == list(range(1, 9))
 
 
+@pytest.mark.long
 def test_resume_after_a_real_kill(full_run, tmp_path):
     """kill -9 midway (no cleanup runs): --resume reaches the weights of the uninterrupted run."""
     run = tmp_path / "killed"
@@ -166,6 +169,7 @@ def test_resume_after_a_real_kill(full_run, tmp_path):
     assert _same(_weights(run / "last.pt"), _weights(full_run / "last.pt"))
 
 
+@pytest.mark.long
 def test_init_starts_from_the_given_weights(full_run, tmp_path):
     from test_model import _distance, _initial_weights
     from nm_core.training import TRAIN_PRESETS
@@ -195,6 +199,7 @@ def _colmap(root, images: bool = True):
         f"1 1 0 0 0 0 0 0 1 a.png\n{pts}\n2 0.999 0 0.0436 0 -0.3 0 0 1 b.png\n{pts}\n")
 
 
+@pytest.mark.long
 def test_sfm_trains_on_the_given_reconstruction(tmp_path):
     _colmap(tmp_path / "proj")
     r = run_cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run", "--sfm", tmp_path / "proj",

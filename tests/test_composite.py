@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from markeredit.composite import Layer, composite
 from markeredit.motionblur import Motion
@@ -117,6 +118,7 @@ def test_a_second_opinion_drops_what_it_sees_uncovered_and_is_asked_only_when_ne
     assert len(asked) == 1
 
 
+@pytest.mark.long
 def test_the_shipped_network_sees_an_occluder_and_not_a_blurred_print():
     """The second opinion insert-ad asks for by default: along the right map, MarkerNet's
     visibility marks most of a pasted occluder hidden and a motion-blurred, unevenly lit print

@@ -81,6 +81,7 @@ def test_out_of_range_numbers_are_usage_errors(clip, out, args, word):  # noqa: 
     nothing_in(out)
 
 
+@pytest.mark.long
 def test_crf_limits_are_accepted(clip, out):  # noqa: F811
     from markeredit.video import probe
 
@@ -145,6 +146,7 @@ def _keyframe(clip):
     return next(iter(read_frames(clip / "clip.mp4")))
 
 
+@pytest.mark.long
 def test_a_jpeg_of_the_keyframe_is_no_edit(clip, out):  # noqa: F811
     import cv2
 
@@ -174,6 +176,7 @@ def test_a_jpeg_of_the_keyframe_is_no_edit(clip, out):  # noqa: F811
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.long
 def test_device_cuda_without_cuda(clip, out):  # noqa: F811
     import torch
 
@@ -287,6 +290,7 @@ def test_an_encoder_that_dies_is_one_line_with_its_message(clip, out):  # noqa: 
     nothing_in(out)
 
 
+@pytest.mark.long
 def test_all_outputs_land_or_none(clip, out):  # noqa: F811
     """The debug video fails after the main output is complete: neither lands, and a rerun
     without it is not refused as 'output exists'."""
@@ -392,6 +396,7 @@ def test_a_signal_midway_removes_every_temporary_file(long_clip, tmp_path, comma
 
 
 @pytest.mark.parametrize("command", ["insert-ad", "track"])
+@pytest.mark.long
 def test_ctrl_c_at_any_moment_exits_130_in_one_line_or_the_run_lands_whole(clip, tmp_path, command):  # noqa: F811
     """Ctrl-C swept over a whole run, once or twice in a row: while the modules load, mid-run,
     as the encoder flushes and the outputs land. Each try either stops (130, one line, nothing
@@ -477,6 +482,7 @@ def test_train_refuses_no_steps_and_a_missing_checkpoint(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.long
 def test_a_truncated_log_is_named_and_a_checkpoint_warns_nothing(tmp_path):
     run = tmp_path / "run"
     r = cli("nm_core", "train", "--preset", "tiny", "-o", run, "--stop-after", 4)
@@ -532,6 +538,7 @@ def test_version():
     assert r.returncode == 0 and r.stdout.strip() == f"nm_core {nm_core.__version__}"
 
 
+@pytest.mark.long
 def test_warnings_go_through_logging(clip, out):  # noqa: F811
     """A marker never found: one warning line, as the logging formatter writes it."""
     from nm_core.images import save_image
@@ -598,6 +605,7 @@ def test_scene_files_are_read_without_unpickling_code(tmp_path):
     assert len(views) == 3
 
 
+@pytest.mark.long
 def test_train_names_an_untrusted_scene_file(tmp_path):
     f = _scene(tmp_path / "bad", extra=_Payload(str(tmp_path / "ran")))
     r = cli("nm_core", "train", "--preset", "tiny", "-o", tmp_path / "run", "--sfm", tmp_path / "bad")
@@ -638,6 +646,7 @@ def _steps_of(run):
     return torch.load(run / "last.pt", weights_only=True)["step"]
 
 
+@pytest.mark.long
 def test_a_resume_goes_on_with_the_runs_own_config(tmp_path):
     """--resume takes the run's config from its folder: no flags go on to the run's steps
     (not the preset's), a flag that would change the run is refused and leaves it as it was,
@@ -667,6 +676,7 @@ def test_a_resume_goes_on_with_the_runs_own_config(tmp_path):
 
 
 @pytest.mark.parametrize("keep", [2, 0])
+@pytest.mark.long
 def test_a_shortened_log_is_refused_on_resume(tmp_path, keep):
     """A log that lost its last records (or all of them) while last.pt is at a later step is
     refused, naming the log, and a refused resume leaves the run as it was (a larger

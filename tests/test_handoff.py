@@ -186,6 +186,7 @@ def test_an_unknown_export_or_one_over_an_input_is_refused(bent, tmp_path):
     assert (tmp_path / "poster_ae.txt").read_text() == "mine" and not (tmp_path / "poster.json").exists()
 
 
+@pytest.mark.long
 def test_the_report_shows_the_frames_that_deserve_a_look(tmp_path):
     """The worst frames the report shows are those a user would want to see: the one where the
     marker was lost, and the jolt, not simply the first few."""

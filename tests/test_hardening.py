@@ -108,6 +108,7 @@ def test_a_video_replaced_in_place_is_probed_afresh(clip, tmp_path):  # noqa: F8
 
 
 @pytest.mark.parametrize("size", [(321, 241), (64, 1)])
+@pytest.mark.long
 def test_odd_and_one_pixel_tall_videos_keep_their_size(clip, tmp_path, size):  # noqa: F811
     from markeredit.video import probe
 
@@ -164,6 +165,7 @@ def test_paths_with_spaces_and_non_ascii(clip, tmp_path):  # noqa: F811
     assert sorted(p.name for p in d.iterdir()) == ["affiche é.png", "clip 1 ☃.mp4", "sortie ü.mp4"]
 
 
+@pytest.mark.long
 def test_a_marker_larger_than_the_frame_and_an_unknown_method(clip, tmp_path):  # noqa: F811
     import cv2
 

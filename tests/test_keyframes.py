@@ -139,6 +139,7 @@ def test_fix_files_in_json_and_csv(tmp_path):
 
 # --- tracks from a keyframe ---------------------------------------------------------------
 
+@pytest.mark.long
 def test_a_track_from_the_middle_runs_both_ways_in_frame_order_as_exact_as_from_frame_0(clip, tmp_path):
     _, first = track(clip, tmp_path, "k0", "--marker", clip / "poster.png")
     data, mid = track(clip, tmp_path, "k20", "--marker", clip / "poster.png", "--keyframe", "20",
@@ -187,6 +188,7 @@ def test_insert_ad_from_corners_fills_the_quad_s_true_outline(clip, tmp_path):
 
 # --- fixes --------------------------------------------------------------------------------
 
+@pytest.mark.long
 def test_a_fix_is_exact_blends_in_without_a_jump_and_changes_nothing_beyond_the_relock_window(clip, tmp_path):
     _, base = track(clip, tmp_path, "base", "--marker", clip / "poster.png")
     at = 18
@@ -245,6 +247,7 @@ def test_a_fix_near_the_keyframe_leaves_both_exact(clip, tmp_path):
     assert all(a <= b + 0.3 for a, b in zip(gap, gap[1:])), np.round(gap, 2)
 
 
+@pytest.mark.long
 def test_fixes_from_a_file_match_the_same_fixes_given_inline(clip, tmp_path):
     at = 30
     moved = truth(at) + [[2.0, 2.0]] * 4
@@ -254,6 +257,7 @@ def test_fixes_from_a_file_match_the_same_fixes_given_inline(clip, tmp_path):
     assert [f["corners"] for f in inline] == [f["corners"] for f in from_file]
 
 
+@pytest.mark.long
 def test_bad_corners_keyframes_and_fixes_are_one_line_errors(clip, tmp_path):
     out = tmp_path / "t.json"
     video, poster = clip / "clip.mp4", clip / "poster.png"

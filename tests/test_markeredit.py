@@ -74,6 +74,7 @@ def test_track_writes_json_and_csv_that_follow_the_marker(clip, tmp_path):
     assert len(rows) == 12 and abs(float(rows[5]["x_tl"]) - frames[5]["corners"][0][0]) < 1e-2
 
 
+@pytest.mark.long
 def test_track_marker_never_visible(clip, tmp_path):
     flat = np.full((60, 80, 3), 90, np.uint8)
     save_image(tmp_path / "flat.png", flat)

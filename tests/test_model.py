@@ -63,6 +63,7 @@ def _distance(a: dict, b: dict) -> float:
     return float(sum((a[k].float() - b[k].float()).abs().sum() for k in a if a[k].is_floating_point()))
 
 
+@pytest.mark.long
 def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     cfg = TRAIN_PRESETS["tiny"]
     train(cfg, tmp_path / "full", quiet=True)
@@ -82,6 +83,7 @@ def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
         train(cfg, tmp_path / "full", quiet=True)
 
 
+@pytest.mark.long
 def test_two_process_ddp_training_on_cpu(tmp_path):
     """torchrun with the gloo backend: two ranks share a batch; rank 0 writes the run."""
     import socket
@@ -131,6 +133,7 @@ def test_a_nan_loss_stops_training_with_its_step(tmp_path, monkeypatch):
     assert _distance(ck["model"], _initial_weights(cfg)) > 1e-3
 
 
+@pytest.mark.long
 def test_fine_tuning_starts_from_the_given_weights(tmp_path):
     cfg = TRAIN_PRESETS["tiny"]
     train(cfg, tmp_path / "base", quiet=True)
@@ -183,6 +186,7 @@ def test_step_kinds_take_their_shares_and_tiny_runs_all_three():
     assert {step_kind(plain, s) for s in range(100)} == {"flying"}
 
 
+@pytest.mark.long
 def test_training_lowers_the_validation_error_from_its_start(tmp_path):
     """Forty steps of the tiny model: the refinement's PCK-3 on the fixed validation set
     grows several times over the untrained network's, and past the start it refines."""

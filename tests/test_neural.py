@@ -75,6 +75,7 @@ def test_bad_weights_are_clear_errors(tmp_path, pair):
 
 
 @pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
+@pytest.mark.long
 def test_shipped_weights_find_a_planar_marker():
     from dataclasses import replace
 
@@ -101,6 +102,7 @@ def test_shipped_weights_find_a_planar_marker():
 
 
 @pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
+@pytest.mark.long
 def test_the_shipped_refinement_beats_its_sift_start_on_bent_pairs():
     """Thin-plate-spline pairs: a homography cannot follow the bend, the refinement can."""
     from dataclasses import replace
@@ -166,6 +168,7 @@ def test_a_smooth_displacement_is_inverted_exactly():
 
 
 @pytest.mark.skipif(not default_weights().is_file(), reason="no shipped weights in this checkout")
+@pytest.mark.long
 def test_the_fine_pass_sharpens_a_bend():
     """The second pass at twice the grid: the network's error is about as many working
     pixels at any size, so halving them brings more of a bend within a pixel than a second
@@ -243,6 +246,7 @@ def test_a_warm_start_refines_the_last_map_in_one_short_pass(monkeypatch):
     assert after > before + 0.3, (before, after)
 
 
+@pytest.mark.long
 def test_a_video_track_does_not_drift_when_each_frame_starts_from_the_last():
     """Fed its own answer as the next frame's start, again and again, the network must not
     pile its errors up: each frame's error is measured afresh from the classical start, so

@@ -118,6 +118,7 @@ def footprints(frames, runs) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return got
 
 
+@pytest.mark.long
 def test_blur_glare_and_shading_on_a_bend_do_not_eat_the_edit(surface, tmp_path):
     """No occluder: the edit survives in every frame, whole (an eaten edit is a ruined shot)."""
     frames, _ = film(*surface, with_hand=False, speed=7.0, bent=True)
@@ -130,6 +131,7 @@ def test_blur_glare_and_shading_on_a_bend_do_not_eat_the_edit(surface, tmp_path)
     assert shown / total >= 0.98 and worst >= 0.94, (shown / total, worst)
 
 
+@pytest.mark.long
 def test_a_hand_that_comes_in_over_the_outline_stays_in_front(surface, tmp_path):
     """A hand moves in from outside the print and across the edit: where it covers the edit
     the hand shows, and the rest of the edit still does, glare and blur and all. (A flat

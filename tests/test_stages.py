@@ -91,6 +91,7 @@ def test_a_failing_stage_in_a_command_leaves_no_output(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("command", ["insert-ad", "propagate", "track"])
+@pytest.mark.long
 def test_staged_and_one_after_another_write_the_same_bytes(tmp_path, command):
     import cv2
 

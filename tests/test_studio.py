@@ -205,6 +205,7 @@ def test_a_refused_track_changes_nothing_and_a_new_track_replaces_a_running_one(
     assert np.abs(np.array(track["12"]["corners"]) - truth(12)).max() < 0.01
 
 
+@pytest.mark.long
 def test_the_command_prints_its_url_first_and_ctrl_c_leaves_no_temporary_files(clip, tmp_path):
     scratch = tmp_path / "tmp"
     scratch.mkdir()
@@ -273,6 +274,7 @@ def wait_for(condition, what, timeout: float = 180):
     raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
 
 
+@pytest.mark.long
 def test_a_user_clicks_the_corners_tracks_fixes_a_frame_and_exports(clip, tmp_path):
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
