@@ -20,6 +20,7 @@ EXAMPLES = """examples:
   markeredit insert-ad clip.mp4 --corners 412,230,741,218,760,690,420,705 --keyframe 36 --ad my_ad.png -o out.mp4
   markeredit track clip.mp4 --marker poster.png -o track.json --fix 120:410,228,738,216,757,688,418,703
   markeredit studio clip.mp4
+  markeredit ar clip.mp4 --marker poster.png -o ar.mp4
   markeredit track clip.mp4 --marker poster.png -o track.json --export ae --export nuke --export stmap --report report.html
 """
 
@@ -85,15 +86,19 @@ def _debug(p: argparse.ArgumentParser) -> None:
                    "outline, confidence, occlusion matte, frame number")
 
 
-def _export(p: argparse.ArgumentParser, beside: str, camera: bool = False) -> None:
-    kinds = EXPORTS if camera else tuple(f for f in EXPORTS if f != "camera")
-    also = (", camera (the camera solved from the marker: a .camera.json file, and a Blender script, a "
-            "Nuke Camera node and an After Effects script that build it)") if camera else ""
+CAMERA_EXPORT = ("camera (the camera solved from the marker: a .camera.json file, and a Blender script, a "
+                 "Nuke Camera node and an After Effects script that build it)")
+
+
+def _export(p: argparse.ArgumentParser, beside: str, camera: bool = False, only_camera: bool = False) -> None:
+    kinds = ("camera",) if only_camera else EXPORTS if camera else tuple(f for f in EXPORTS if f != "camera")
+    what = (CAMERA_EXPORT if only_camera else
+            "ae (After Effects corner pin), nuke (CornerPin2D), stmap (STMap sequence), matte (occlusion matte "
+            "sequence)" + (", " + CAMERA_EXPORT if camera else ""))
     p.add_argument("--export", action="append", choices=kinds, default=[],
-                   help=f"also write files for compositing apps, beside {beside} and named after it: ae "
-                        "(After Effects corner pin), nuke (CornerPin2D), stmap (STMap sequence), matte "
-                        f"(occlusion matte sequence){also}; repeat for several")
-    if camera:
+                   help=f"also write files for compositing apps, beside {beside} and named after it: {what}; "
+                        "repeat for several")
+    if camera or only_camera:
         p.add_argument("--focal", type=_positive, help="the camera's focal length in pixels, for --export camera "
                        "(default: told from the clip's perspective)")
         p.add_argument("--focal-mm", type=_positive, help="the focal length in mm, with --sensor-mm (in place "
@@ -101,6 +106,16 @@ def _export(p: argparse.ArgumentParser, beside: str, camera: bool = False) -> No
         p.add_argument("--sensor-mm", type=_positive, help="the width in mm of the sensor area the frame shows")
         p.add_argument("--marker-width", type=_positive, default=1.0,
                        help="the marker's width in the camera's world units (default 1)")
+
+
+def _xyz(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(abs(x) < float("inf") for x in v):
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z (three numbers), got {text!r}")
+    return v
 
 
 def _positive(text: str) -> float:
@@ -212,6 +227,30 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("-o", "--output", required=True, help="output video (.mp4)")
     _video_out(g)
     _common(g)
+
+    r = sub.add_parser("ar", help="stand a 3-D model on the marker in every frame",
+                       epilog="example: markeredit ar clip.mp4 --marker poster.png -o ar.mp4\n"
+                              "         markeredit ar clip.mp4 --marker poster.png --model robot.glb --scale 0.5 "
+                              "--offset 0,0.1,0 -o ar.mp4 --export camera")
+    r.add_argument("video")
+    r.add_argument("--marker", action="append", help="picture of the marker the model stands on (or --corners)")
+    r.add_argument("-o", "--output", required=True, help="output video (.mp4)")
+    r.add_argument("--model", help="the model: a glTF/GLB or OBJ file (default: a bevelled box)")
+    r.add_argument("--scale", type=_positive,
+                   help="marker-world units per model unit (default: the model's widest side spans 40%% of "
+                        "the marker's width; --marker-width sets the world's units)")
+    r.add_argument("--offset", type=_xyz, default=(0.0, 0.0, 0.0),
+                   help="X,Y,Z: move the model from the marker's centre, in the marker's world: X along its top "
+                        "edge, Y down its left edge, Z into it (a negative Z lifts the model)")
+    for flag, what in (("--shadow", "a soft contact shadow on the marker under the model"),
+                       ("--motion-blur", "the model blurred over the shutter as the frame's motion is"),
+                       ("--occlusion", "what covers the marker stays in front of the model's base"),
+                       ("--relight", "the model takes the light measured on the marker")):
+        r.add_argument(flag, default="on", choices=("on", "off"), help=f"{what} (default on)")
+    _footage(r)
+    _debug(r)
+    _export(r, "-o", only_camera=True)
+    _common(r)
 
     s = sub.add_parser("studio", help="pick the marker, track, fix and export on a page in the browser",
                        epilog="example: markeredit studio clip.mp4\n"
@@ -520,6 +559,33 @@ def cmd_insert_ad(a) -> int:
     return _report(a, "ad inserted in", r.tallies, r.frames, a.output, m.names)
 
 
+def cmd_ar(a) -> int:
+    from .ar import ARConfig, render_ar
+    from .model3d import load_model
+    from .video import probe
+
+    info = probe(a.video)
+    _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
+    if len(a.marker or a.corners or ()) != 1:
+        raise ValueError("ar stands the model on one marker: give one --marker (or one --corners)")
+    model = load_model(a.model) if a.model else None
+    config = ARConfig(scale=a.scale, offset=a.offset, shadow=a.shadow == "on", motion_blur=a.motion_blur == "on",
+                      occlusion=a.occlusion == "on", relight=a.relight == "on")
+    m = _markers(a, info.frames)
+    inputs = (*(a.marker or ()), *((a.model,) if a.model else ()), *_fix_files(a))
+    run = _run_options(a, inputs)
+    with landing_with_markers(a, m, run):
+        r = render_ar(a.video, m.pictures[0], a.output, _matcher(a), model, config, camera=_camera(a, info.width),
+                      run=run, keys=m.keys, debug=a.debug, exports=_exports(a))
+    return _report(a, "model drawn in", r.tallies, r.frames, a.output, m.names)
+
+
+def landing_with_markers(a, m, run):
+    from .pipeline import landing_with
+
+    return landing_with(list(zip(a.marker_out or (), m.pictures)), run)
+
+
 def cmd_propagate(a) -> int:
     from nm_core.images import is_image, load_layer
 
@@ -601,8 +667,8 @@ def cmd_batch(a) -> int:
     return r.exit_code
 
 
-COMMANDS = {"track": cmd_track, "insert-ad": cmd_insert_ad, "propagate": cmd_propagate, "studio": cmd_studio,
-            "batch": cmd_batch}
+COMMANDS = {"track": cmd_track, "insert-ad": cmd_insert_ad, "propagate": cmd_propagate, "ar": cmd_ar,
+            "studio": cmd_studio, "batch": cmd_batch}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,21 +7,16 @@ import json
 import math
 
 import cv2
-import imageio_ffmpeg
 import numpy as np
 import pytest
 from apps import ae_corners, blender_corners, nuke_corners, run_jsx
-from conftest import film, run_cli
+from conftest import run_cli
 
 from markeredit.camera import (CameraConfig, Sighting, focal_from_fov, intrinsics, pose_from_homography,
                                project, solve_camera)
-from nm_core.images import save_image
 from nm_core.synth.camera_path import CameraPathConfig, camera_path
-from nm_core.synth.posters import make_poster
 
-W, H, FPS, FRAMES = 320, 240, 10, 16
-MW, MH = 240, 180
-FOCAL = 360.0
+from conftest import FOCAL, FPS, FRAMES, H, MH, MW, W
 
 
 def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -105,25 +100,6 @@ def test_the_pose_of_a_homography_puts_the_marker_in_front():
 # ------------------------------------------------------------------------------- the command
 
 @pytest.fixture(scope="module")
-def posed_clip(tmp_path_factory):
-    """A 16-frame 320x240 clip of a poster filmed by a camera circling it in perspective
-    (focal length 360 px), the poster's picture, and the camera's truth."""
-    d = tmp_path_factory.mktemp("posed")
-    marker = make_poster(np.random.default_rng(11), MH, MW)
-    bg = cv2.GaussianBlur(make_poster(np.random.default_rng(12), H, W), (0, 0), 4).astype(np.float32)
-    path = camera_path(7, MH / MW, CameraPathConfig(frames=FRAMES, size=(W, H), focal=(FOCAL, FOCAL), tilt=50,
-                                                    fill=0.55, speed=2.0))
-    save_image(d / "marker.png", marker)
-    w = imageio_ffmpeg.write_frames(str(d / "clip.mp4"), (W, H), fps=FPS, quality=None,
-                                    output_params=["-crf", "10"], macro_block_size=1, ffmpeg_log_level="error")
-    w.send(None)
-    for k in range(FRAMES):
-        w.send(np.ascontiguousarray(film(marker, bg, path.homography(k, (MW, MH)))))
-    w.close()
-    return d, path
-
-
-@pytest.fixture(scope="module")
 def exported(posed_clip, tmp_path_factory):
     d, _ = posed_clip
     out = tmp_path_factory.mktemp("camera") / "track.json"
@@ -192,6 +168,7 @@ def test_the_exported_camera_is_the_true_one(exported, posed_clip):
         assert np.linalg.norm(C - C0) < 0.02 * np.linalg.norm(C0 - centre)
 
 
+@pytest.mark.long
 def test_a_given_focal_length_is_the_camera_s(posed_clip, tmp_path):
     d, _ = posed_clip
     for args, focal in ((["--focal", "400"], 400.0), (["--focal-mm", "35", "--sensor-mm", "28"], 35 / 28 * W)):
@@ -204,6 +181,7 @@ def test_a_given_focal_length_is_the_camera_s(posed_clip, tmp_path):
         assert cam["marker_width"] == 0.3
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("args, code, says", [
     (["--export", "camera", "--focal-mm", "35"], 1, "--focal-mm and --sensor-mm go together"),
     (["--export", "camera", "--focal", "300", "--focal-mm", "35", "--sensor-mm", "36"], 1, "not both"),
