@@ -560,10 +560,14 @@ def cmd_insert_ad(a) -> int:
 
 
 def cmd_ar(a) -> int:
+    from nm_core.images import is_image
+
     from .ar import ARConfig, render_ar
     from .model3d import load_model
     from .video import probe
 
+    if is_image(a.video):
+        raise ValueError(f"{a.video}: ar is for videos (the camera is solved over a clip's frames)")
     info = probe(a.video)
     _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
     if len(a.marker or a.corners or ()) != 1:
