@@ -6,7 +6,7 @@ the camera over the whole clip. The second draws each frame: the occlusion matte
 marker's light, measured as insert-ad measures them; a soft contact shadow on the marker's
 plane under the model; the model rendered through the frame's camera (``raster.py``), lit
 by the light measured on the marker, blurred over the shutter as the frame's motion is, and
-kept behind what covers the marker near its base.
+kept behind what covers the marker.
 """
 from __future__ import annotations
 
@@ -43,7 +43,6 @@ log = logging.getLogger(__name__)
 SHADOW = 0.55          # the contact shadow's darkness where the model touches the plane
 SHADOW_REACH = 0.12    # how high above the plane (a share of the model's height) it still darkens
 SHADOW_SIZE = 256      # the shadow map's pixels across the model's footprint
-BASE = 0.25            # what covers the marker hides the model up to this share of its height
 LIGHT_MEMORY = 0.35    # the weight a frame's light reading gets against the ones before
 MAX_BLUR_SAMPLES = 8   # renders averaged over the shutter, at most
 BLUR_STEP_PX = 1.5     # one more render each time the model moves this far while the shutter is open
@@ -57,7 +56,7 @@ class ARConfig:
     side spans 40% of the marker's width); offset: moves it in the marker's world (X along the
     top edge, Y down the left edge, Z into the marker: -Z lifts it); shadow, motion_blur,
     occlusion, relight: the contact shadow, the shutter's blur, what covers the marker kept
-    in front of the model's base, the light measured on the marker."""
+    in front of the model, the light measured on the marker."""
 
     scale: float | None = None
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -217,17 +216,16 @@ def draw_model(frame: np.ndarray, raster: Rasterizer, cam: CameraTrack, i: int, 
     gain = light.gain if config.relight else np.ones(3)
     key = key_light(light.slope) if config.relight else np.asarray(KEY)
     rgb, alpha = np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32)
-    for k, (R, t) in enumerate(poses):
+    for R, t in poses:
         d = raster.draw(cam.K, R, t, gain, key)
         rgb += d.rgb / len(poses)
         alpha += d.alpha / len(poses)
-        if k == len(poses) // 2:
-            height = d.height           # the model's surface at mid-shutter
     if config.occlusion:
-        # what covers the marker is in front of the plane: of the model, it hides the base
-        hide = covered * (height <= BASE * mesh.height) * (alpha > 0)
-        rgb *= (1 - hide)[..., None]
-        alpha *= 1 - hide
+        # What covers the marker is nearer than the marker there, and taken to be nearer than
+        # the model too: a hand or a card passing in front (the matte knows nothing off the
+        # marker, where the model is drawn whatever passes).
+        rgb *= (1 - covered)[..., None]
+        alpha *= 1 - covered
     out = out * (1 - alpha[..., None]) + rgb * 255.0
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 

@@ -89,29 +89,32 @@ def test_the_light_on_the_marker_is_read_and_its_bright_side_leads_the_key():
     assert key[0] > 0.3 and key[2] < 0 and abs(np.linalg.norm(key) - 1) < 1e-9
 
 
-def test_what_covers_the_marker_hides_the_model_s_base_not_its_top():
-    """A matte over the whole frame: the model's lowest part (its sides near the plane) is
-    hidden behind it, its top stays; and the contact shadow darkens the plane only where
-    nothing covers it."""
+def test_what_covers_the_marker_hides_the_model_and_the_shadow_falls_where_nothing_does():
+    """Where the matte says something covers the marker, the frame shows through the model
+    (a hand or a card passing in front); elsewhere the model is drawn as before. The contact
+    shadow is darkest under the model and none far from it."""
     mesh = place(default_model(), (1.0, 0.75))
     K, R, t = _camera(tilt=0.9, distance=2.0)
     cam = CameraTrack(W, H, 10.0, K, "given", (MW, MH), 1.0, (CameraFrame(0, True, R, t, 0.0),))
     frame = np.full((H, W, 3), 128, np.uint8)
+    covered = np.zeros((H, W), np.float32)
+    covered[:, : W // 2] = 1.0                   # the left half of the frame is covered
     r = Rasterizer(mesh, (W, H))
     try:
         bare = r.draw(K, R, t)
         off = ARConfig(shadow=False, motion_blur=False, relight=False)
         open_ = draw_model(frame, r, cam, 0, 0.5, _Light(), np.zeros((H, W), np.float32), None, mesh, off)
-        covered = draw_model(frame, r, cam, 0, 0.5, _Light(), np.ones((H, W), np.float32), None, mesh, off)
+        half = draw_model(frame, r, cam, 0, 0.5, _Light(), covered, None, mesh, off)
     finally:
         r.release()
-    low = (bare.alpha > 0.99) & (bare.height < 0.2 * mesh.height)
-    high = (bare.alpha > 0.99) & (bare.height > 0.9 * mesh.height)
-    assert low.sum() > 20 and high.sum() > 20
-    assert np.abs(covered[low].astype(int) - 128).max() <= 1          # the frame shows through
-    assert np.abs(covered[high].astype(int) - open_[high]).max() <= 1  # the top is drawn as before
+    model = bare.alpha > 0.99
+    left, right = model & (covered > 0), model & (covered == 0)
+    assert left.sum() > 100 and right.sum() > 100
+    assert np.abs(half[left].astype(int) - 128).max() <= 1             # the frame shows through
+    assert np.abs(half[right].astype(int) - open_[right]).max() <= 1   # drawn as before
+    assert np.abs(open_[left].astype(int) - 128).mean() > 20           # (where it was drawn)
     dark, to_world = contact_shadow(mesh)
-    assert dark.max() > 0.5 and dark[0, 0] < 0.01   # darkest under the model, none far from it
+    assert dark.max() > 0.5 and dark[0, 0] < 0.01
 
 
 def test_bad_models_are_one_line_naming_the_file(tmp_path, monkeypatch):
@@ -182,3 +185,27 @@ def test_ar_takes_one_marker(posed_clip, tmp_path):
     r = run_cli("markeredit", "ar", d / "clip.mp4", "--marker", d / "marker.png", "--marker", d / "marker.png",
                 "-o", tmp_path / "o.mp4", "--quiet")
     assert_clean_error(r, "one marker")
+
+
+def test_the_light_is_filtered_and_the_shutter_spans_the_frame_s_motion():
+    """A light reading moves the model's light part of the way (a misreading is damped, a
+    steady change arrives in a few frames), and a fast move is drawn over several poses of the
+    open shutter, centred on the frame's own; a still camera needs one."""
+    from markeredit.ar import LIGHT_MEMORY, shutter_poses
+
+    light = _Light()
+    light.update((np.array([0.5, 0.5, 0.5]), np.zeros(2)))
+    assert np.allclose(light.gain, 0.5)                     # the first reading is taken as it is
+    light.update((np.array([1.0, 1.0, 1.0]), np.zeros(2)))
+    assert np.allclose(light.gain, 0.5 + LIGHT_MEMORY * 0.5)
+    for _ in range(10):
+        light.update((np.array([1.0, 1.0, 1.0]), np.zeros(2)))
+    assert np.allclose(light.gain, 1.0, atol=0.01)     # within a dozen frames
+    K, R, t = _camera()
+    still = tuple(CameraFrame(k, True, R, t, 0.0) for k in range(3))
+    assert len(shutter_poses(still, 1, 0.5, K, np.array([0.5, 0.375, 0.0]))) == 1
+    moving = tuple(CameraFrame(k, True, R, t + np.array([0.05 * k, 0, 0]), 0.0) for k in range(3))
+    poses = shutter_poses(moving, 1, 0.5, K, np.array([0.5, 0.375, 0.0]))
+    assert len(poses) > 2
+    assert np.allclose(np.mean([p[1] for p in poses], axis=0), moving[1].t, atol=1e-9)
+    assert np.ptp([p[1][0] for p in poses]) == pytest.approx(0.5 * 0.05, rel=1e-6)   # half the frame's move
