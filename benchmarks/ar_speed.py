@@ -28,7 +28,7 @@ from nm_core.synth.pool import ImagePool
 def sphere(path: Path, triangles: int) -> None:
     import trimesh
 
-    rows = max(4, int(math.sqrt(triangles / 4)))
+    rows = max(4, round(math.sqrt(triangles / 8)))     # a UV sphere of rows x 2 rows has about 8 rows^2 triangles
     mesh = trimesh.creation.uv_sphere(radius=1.0, count=[rows, 2 * rows])
     mesh.visual.vertex_colors = np.tile([200, 120, 40, 255], (len(mesh.vertices), 1))
     mesh.export(path)

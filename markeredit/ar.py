@@ -129,7 +129,7 @@ def contact_shadow(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
     t = -R @ np.array([centre[0], centre[1], depth])
     r = Rasterizer(mesh, (size, size), samples=1)
     try:
-        d = r.draw(K, R, t)
+        d = r.draw(K, R, t).full((size, size))
     finally:
         r.release()
     reach = max(SHADOW_REACH * mesh.height, 1e-9)
@@ -198,36 +198,70 @@ class _Light:
         self.seen = True
 
 
+def _union(a, b):
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+
+
+def _shadow_region(Hm: np.ndarray, n: int, size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """The frame region the shadow map (n x n pixels, through ``Hm``) covers."""
+    c = np.array([[0, 0, 1], [n, 0, 1], [n, n, 1], [0, n, 1]], np.float64) @ Hm.T
+    if (c[:, 2] <= 1e-12).any():
+        return 0, 0, *size
+    p = c[:, :2] / c[:, 2:]
+    x0, y0 = np.maximum(np.floor(p.min(0)).astype(int) - 1, 0)
+    x1, y1 = np.minimum(np.ceil(p.max(0)).astype(int) + 2, size)
+    return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+
+
 def draw_model(frame: np.ndarray, raster: Rasterizer, cam: CameraTrack, i: int, shutter: float,
                light: _Light, covered: np.ndarray, shadow: tuple[np.ndarray, np.ndarray] | None,
                mesh: Mesh, config: ARConfig) -> np.ndarray:
-    """Frame i ``(H, W, 3)`` uint8 with the model drawn on the marker."""
+    """Frame i ``(H, W, 3)`` uint8 with the model drawn on the marker (only the region the
+    model and its shadow cover is touched)."""
     f = cam.frames[i]
     H, W = frame.shape[:2]
-    out = frame.astype(np.float32)
-    free = 1.0 - covered                     # the plane is seen where nothing covers the marker
-    if shadow is not None:
-        dark, map_to_world = shadow
-        Hf = cam.K @ np.column_stack([f.R[:, 0], f.R[:, 1], f.t])
-        onframe = cv2.warpPerspective(dark, Hf @ map_to_world, (W, H), flags=cv2.INTER_LINEAR)
-        out *= (1.0 - SHADOW * onframe * free)[..., None]
     poses = shutter_poses(cam.frames, i, shutter, cam.K, mesh.positions.mean(0).astype(np.float64)) \
         if config.motion_blur else [(f.R, f.t)]
     gain = light.gain if config.relight else np.ones(3)
     key = key_light(light.slope) if config.relight else np.asarray(KEY)
-    rgb, alpha = np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32)
-    for R, t in poses:
-        d = raster.draw(cam.K, R, t, gain, key)
-        rgb += d.rgb / len(poses)
-        alpha += d.alpha / len(poses)
+    draws = [raster.draw(cam.K, R, t, gain, key) for R, t in poses]
+    region = None
+    for d in draws:
+        if d.alpha.size:
+            region = _union(region, d.roi)
+    if shadow is not None:
+        dark, map_to_world = shadow
+        Hm = cam.K @ np.column_stack([f.R[:, 0], f.R[:, 1], f.t]) @ map_to_world
+        region = _union(region, _shadow_region(Hm, dark.shape[0], (W, H)))
+    if region is None:
+        return frame
+    x0, y0, x1, y1 = region
+    out = frame[y0:y1, x0:x1].astype(np.float32)
+    free = 1.0 - covered[y0:y1, x0:x1]       # the plane is seen where nothing covers the marker
+    if shadow is not None:
+        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+        onframe = cv2.warpPerspective(dark, shift @ Hm, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+        out *= (1.0 - SHADOW * onframe * free)[..., None]
+    rgb, alpha = np.zeros((*out.shape[:2], 3), np.float32), np.zeros(out.shape[:2], np.float32)
+    for d in draws:
+        if not d.alpha.size:
+            continue
+        a0, b0, a1, b1 = d.roi
+        rgb[b0 - y0:b1 - y0, a0 - x0:a1 - x0] += d.rgb / len(draws)
+        alpha[b0 - y0:b1 - y0, a0 - x0:a1 - x0] += d.alpha / len(draws)
     if config.occlusion:
         # What covers the marker is nearer than the marker there, and taken to be nearer than
         # the model too: a hand or a card passing in front (the matte knows nothing off the
         # marker, where the model is drawn whatever passes).
-        rgb *= (1 - covered)[..., None]
-        alpha *= 1 - covered
-    out = out * (1 - alpha[..., None]) + rgb * 255.0
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        rgb *= free[..., None]
+        alpha *= free
+    result = frame.copy()
+    result[y0:y1, x0:x1] = np.clip(out * (1 - alpha[..., None]) + rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return result
 
 
 def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.PathLike, matcher: Matcher,

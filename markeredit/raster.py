@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SAMPLES = 4                      # multisamples per pixel (anti-aliasing)
+MARGIN = 2                       # pixels around the model's projected bounding box that are drawn too
 AMBIENT = 0.45                   # the share of the light that reaches every face, from all around
 KEY = (-0.35, -0.45, -0.82)      # the key light's default direction, towards the light: up (-Z), from the top left
 
@@ -43,20 +44,31 @@ void main() {
     vec3 n = normalize(v_normal);
     float lit = ambient + (1.0 - ambient) * max(dot(n, key), 0.0);
     f_color = vec4(v_color * lit * gain, 1.0);
-    f_height = vec4(v_height, 0.0, 0.0, 1.0);
+    f_height = vec4(v_height, 1.0, 0.0, 1.0);   // (height, coverage): resolved, their ratio is the mean height
 }
 """
 
 
 @dataclass(frozen=True)
 class Drawn:
-    """One render: ``rgb`` ``(H, W, 3)`` float32 premultiplied by ``alpha`` ``(H, W)`` in [0, 1]
-    (the model's coverage of each pixel), and ``height`` ``(H, W)``: how high above the marker's
-    plane the model's visible surface is (world units; 0 where the model is not drawn)."""
+    """One render, over the frame region ``roi`` (x0, y0, x1, y1) that the model's bounding box
+    covers: ``rgb`` ``(h, w, 3)`` float32 premultiplied by ``alpha`` ``(h, w)`` in [0, 1] (the
+    model's coverage of each pixel), and ``height`` ``(h, w)``: how high above the marker's
+    plane the model's visible surface is (world units; 0 where the model is not drawn).
+    Nothing is drawn outside ``roi``."""
 
     rgb: np.ndarray
     alpha: np.ndarray
     height: np.ndarray
+    roi: tuple[int, int, int, int]
+
+    def full(self, size: tuple[int, int]) -> "Drawn":
+        """The same over the whole frame of ``size`` (w, h)."""
+        w, h = size
+        x0, y0, x1, y1 = self.roi
+        rgb, alpha, height = np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+        rgb[y0:y1, x0:x1], alpha[y0:y1, x0:x1], height[y0:y1, x0:x1] = self.rgb, self.alpha, self.height
+        return Drawn(rgb, alpha, height, (0, 0, w, h))
 
 
 def gl_projection(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
@@ -101,47 +113,72 @@ class Rasterizer:
         self.vao = self.ctx.vertex_array(self.prog, [(self.vbo, "3f 3f 3f", "position", "normal", "color")],
                                          self.ibo)
         self.msaa = self.ctx.framebuffer(
-            [self.ctx.renderbuffer((w, h), 4, samples=samples, dtype="f4"),
-             self.ctx.renderbuffer((w, h), 4, samples=samples, dtype="f4")],
+            [self.ctx.renderbuffer((w, h), 4, samples=samples, dtype="f1"),
+             self.ctx.renderbuffer((w, h), 2, samples=samples, dtype="f4")],
             self.ctx.depth_renderbuffer((w, h), samples=samples))
-        self.out = self.ctx.framebuffer([self.ctx.renderbuffer((w, h), 4, dtype="f4"),
-                                         self.ctx.renderbuffer((w, h), 4, dtype="f4")])
-        self.extent = float(np.linalg.norm(mesh.positions.max(0) - mesh.positions.min(0)))
+        self.out = self.ctx.framebuffer([self.ctx.renderbuffer((w, h), 4, dtype="f1"),
+                                         self.ctx.renderbuffer((w, h), 2, dtype="f4")])
+        lo, hi = mesh.positions.min(0).astype(np.float64), mesh.positions.max(0).astype(np.float64)
+        self.box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self.extent = float(np.linalg.norm(hi - lo))
         self.centre = mesh.positions.mean(0).astype(np.float64)
+
+    def region(self, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The frame region (x0, y0, x1, y1) the model's bounding box covers through the camera
+        (the whole frame where the box reaches behind the camera), None where that is off the
+        frame."""
+        w, h = self.size
+        c = self.box @ R.T + t
+        if (c[:, 2] <= 1e-9).any():
+            return 0, 0, w, h
+        p = c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        x0, y0 = np.floor(p.min(0)).astype(int) - MARGIN
+        x1, y1 = np.ceil(p.max(0)).astype(int) + MARGIN + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
 
     def draw(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, gain=(1.0, 1.0, 1.0),
              key=KEY) -> Drawn:
         """The mesh seen by the camera ``K [R | t]``, lit by ``key`` (a direction in the world,
         towards the light) and tinted by ``gain`` (the light measured on the marker, per
-        channel)."""
+        channel). Only the region the model covers is drawn (``region``)."""
         import moderngl
 
-        w, h = self.size
+        roi = self.region(K, R, t)
+        if roi is None:
+            return Drawn(np.zeros((0, 0, 3), np.float32), np.zeros((0, 0), np.float32),
+                         np.zeros((0, 0), np.float32), (0, 0, 0, 0))
+        x0, y0, x1, y1 = roi
+        w, h = x1 - x0, y1 - y0
+        Kr = K.copy()
+        Kr[0, 2], Kr[1, 2] = K[0, 2] - x0, K[1, 2] - y0     # the region drawn at the viewport's corner
         depth = float((R @ self.centre + t)[2])
         near = max(depth - self.extent, depth * 0.01, 1e-6)
         far = depth + 2 * self.extent
         view = np.eye(4)
         view[:3, :3], view[:3, 3] = R, t
-        mvp = gl_projection(K, w, h, near, far) @ OPENCV_TO_GL @ view
+        mvp = gl_projection(Kr, w, h, near, far) @ OPENCV_TO_GL @ view
         self.prog["mvp"].write(mvp.T.astype("f4").tobytes())     # column-major
         k = np.asarray(key, np.float64)
         self.prog["key"].value = tuple(k / np.linalg.norm(k))
         self.prog["gain"].value = tuple(float(g) for g in gain)
         self.prog["ambient"].value = AMBIENT
         self.msaa.use()
-        self.ctx.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.msaa.viewport = (0, 0, w, h)
+        self.ctx.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, w, h))
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
         self.vao.render(moderngl.TRIANGLES)
         self.ctx.copy_framebuffer(self.out, self.msaa)      # resolves the samples: edges' coverage
-        color = np.frombuffer(self.out.read(components=4, attachment=0, dtype="f4"), np.float32).reshape(h, w, 4)
-        hgt = np.frombuffer(self.out.read(components=4, attachment=1, dtype="f4"), np.float32).reshape(h, w, 4)
-        color, hgt = color[::-1], hgt[::-1]                 # OpenGL's rows run from the bottom
-        alpha = np.clip(color[..., 3], 0.0, 1.0)
-        drawn = hgt[..., 3] > 1e-3
+        color = np.frombuffer(self.out.read(viewport=(0, 0, w, h), components=4, attachment=0, dtype="f1"),
+                              np.uint8).reshape(h, w, 4)[::-1]          # OpenGL's rows run from the bottom
+        hgt = np.frombuffer(self.out.read(viewport=(0, 0, w, h), components=2, attachment=1, dtype="f4"),
+                            np.float32).reshape(h, w, 2)[::-1]
+        alpha = color[..., 3].astype(np.float32) / 255.0
+        drawn = hgt[..., 1] > 1e-3
         height = np.zeros((h, w), np.float32)
-        height[drawn] = hgt[..., 0][drawn] / hgt[..., 3][drawn]      # the samples' mean height
-        return Drawn(np.ascontiguousarray(color[..., :3]), np.ascontiguousarray(alpha), height)
+        height[drawn] = hgt[..., 0][drawn] / hgt[..., 1][drawn]      # the samples' mean height
+        return Drawn(color[..., :3].astype(np.float32) / 255.0, alpha, height, roi)
 
     def release(self) -> None:
         for obj in (self.vao, self.vbo, self.ibo, self.msaa, self.out, self.prog):

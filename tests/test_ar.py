@@ -50,7 +50,7 @@ def test_the_raster_puts_vertices_where_the_camera_projects_them_anti_aliased():
     K, R, t = _camera()
     r = Rasterizer(mesh, (W, H))
     try:
-        d = r.draw(K, R, t)
+        d = r.draw(K, R, t).full((W, H))
     finally:
         r.release()
     p = project(K, R, t, mesh.positions)
@@ -68,7 +68,7 @@ def test_the_nearer_surface_hides_the_farther_whatever_the_order():
     for quads in ((_quad(-0.3, (1, 0, 0)), _quad(0.0, (0, 1, 0))), (_quad(0.0, (0, 1, 0)), _quad(-0.3, (1, 0, 0)))):
         r = Rasterizer(_mesh(*quads), (W, H))
         try:
-            d = r.draw(K, R, t, key=(0, 0, -1))
+            d = r.draw(K, R, t, key=(0, 0, -1)).full((W, H))
         finally:
             r.release()
         c = d.rgb[H // 2, W // 2]
@@ -101,7 +101,7 @@ def test_what_covers_the_marker_hides_the_model_and_the_shadow_falls_where_nothi
     covered[:, : W // 2] = 1.0                   # the left half of the frame is covered
     r = Rasterizer(mesh, (W, H))
     try:
-        bare = r.draw(K, R, t)
+        bare = r.draw(K, R, t).full((W, H))
         off = ARConfig(shadow=False, motion_blur=False, relight=False)
         open_ = draw_model(frame, r, cam, 0, 0.5, _Light(), np.zeros((H, W), np.float32), None, mesh, off)
         half = draw_model(frame, r, cam, 0, 0.5, _Light(), covered, None, mesh, off)
