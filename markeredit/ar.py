@@ -30,8 +30,8 @@ from .debugview import debug_frame
 from .handoff import open_exports, sighting
 from .model3d import Mesh, default_model, place
 from .options import RenderOptions, RunOptions
-from .pipeline import RunSummary, _bar, _check_keys, _clip, _compositing, _video_out
-from .raster import KEY, Rasterizer
+from .pipeline import RunSummary, _bar, _check_keys, _clip, _compositing, _staged, _video_out
+from .raster import KEY, Rasterizer, check_gl
 from .render import Renderer, Surface
 from .timeline import Keys, StateStore
 from .track import frame_record
@@ -281,22 +281,19 @@ def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.Pat
     size = (camera.marker_width, camera.marker_width * hm / wm)
     mesh = place(model if model is not None else default_model(), size, config.scale, config.offset)
     ins = (video, *run.inputs)
+    check_gl()       # before the clip is tracked: a machine that cannot draw says so at once
     with tempfile.TemporaryDirectory(prefix="markeredit-") as tmp, contextlib.ExitStack() as stack:
         stack.enter_context(output_group())
         out = stack.enter_context(atomic_video(output, info, inputs=ins, overwrite=run.overwrite, crf=run.crf))
         dbg = stack.enter_context(_video_out(debug, info, ins, run))
         ex = stack.enter_context(open_exports(output, exports, info.fps, (info.height, info.width), [marker], None,
                                               ins, run.overwrite, camera))
-        # the shadow's own GL context first: releasing it would leave the model's one not current
-        shadow = contact_shadow(mesh) if config.shadow else None
-        raster = Rasterizer(mesh, (info.width, info.height))
-        stack.callback(raster.release)
         bar = stack.enter_context(_bar(info, "ar", run, total=2 * info.frames + keys.keyframe))
         store = StateStore(Path(tmp), [(hm, wm)], info.frames, "ar")
         stack.callback(store.close)
         track = _clip(video, info, [marker], matcher, _compositing(tracker), keys, Path(tmp), stack, bar).step
         sightings, tally = [], Tally()
-        for i, (_, states) in enumerate(track(read_frames(video))):
+        for i, (_, states) in enumerate(_staged(read_frames(video), [track], run)):
             s = states[0]
             store[i] = states
             tally.add(s)
@@ -310,23 +307,41 @@ def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.Pat
             log.warning(f"{video}: too little perspective in the clip to tell the focal length; the camera "
                         f"has a {camera.default_fov:g} degree field of view across the frame (--focal sets it)")
         measure = Renderer([Surface(marker, Layer(marker, np.ones((hm, wm), np.float32)))], render)
-        light = _Light()
-        for i, frame in enumerate(read_frames(video)):
-            states = store[i]
-            r = measure.draw(frame, states, stack=False)
-            drawn = r.drawn[0]
-            result = frame
-            if cam.frames[i].visible:
-                covered, roi = _covered_frame(drawn, frame.shape[:2])
-                if roi is not None and drawn.coords is not None:
-                    x0, y0, x1, y1 = roi
-                    seen = np.isfinite(drawn.coords).all(-1) & (drawn.visibility > 0.95) & (covered[y0:y1, x0:x1] < 0.5)
-                    light.update(marker_light(frame[y0:y1, x0:x1], drawn.coords, seen, marker))
-                result = draw_model(frame, raster, cam, i, measure.shutters[0].share, light, covered, shadow,
-                                    mesh, config)
+
+        def measured(frames):
+            """Each frame with its states and the matte and placement insert-ad would measure."""
+            for i, frame in enumerate(frames):
+                states = store[i]
+                yield i, frame, states, measure.draw(frame, states, stack=False).drawn[0]
+
+        def drawing(items):
+            """Each frame with the model drawn in, and its debug view. The GL contexts are made,
+            used and released in this step's own thread: a context is current in one thread."""
+            shadow = contact_shadow(mesh) if config.shadow else None   # its context first, released
+            raster = Rasterizer(mesh, (info.width, info.height))
+            light = _Light()
+            try:
+                for i, frame, states, drawn in items:
+                    result = frame
+                    if cam.frames[i].visible:
+                        covered, roi = _covered_frame(drawn, frame.shape[:2])
+                        if roi is not None and drawn.coords is not None:
+                            x0, y0, x1, y1 = roi
+                            seen = (np.isfinite(drawn.coords).all(-1) & (drawn.visibility > 0.95)
+                                    & (covered[y0:y1, x0:x1] < 0.5))
+                            light.update(marker_light(frame[y0:y1, x0:x1], drawn.coords, seen, marker))
+                        result = draw_model(frame, raster, cam, i, measure.shutters[0].share, light, covered,
+                                            shadow, mesh, config)
+                    view = _debug(debug_frame(result, states[0], (hm, wm), drawn=drawn), cam, i, mesh) \
+                        if dbg is not None else None
+                    yield result, view
+            finally:
+                raster.release()
+
+        for result, view in _staged(read_frames(video), [measured, drawing], run):
             out.write(result)
             if dbg is not None:
-                dbg.write(_debug(debug_frame(result, states[0], (hm, wm), drawn=drawn), cam, i, mesh))
+                dbg.write(view)
             bar.update(1)
     return RunSummary(info.frames, [tally])
 

@@ -98,6 +98,11 @@ def _context():
                        f"llvmpipe driver do on a CPU): {errors[-1]}")
 
 
+def check_gl() -> None:
+    """Raise the one-line error ``Rasterizer`` would, where this machine cannot draw."""
+    _context().release()
+
+
 class Rasterizer:
     """Renders one mesh into frames of ``size`` (w, h), again and again: the mesh goes to the GL
     once, each ``draw`` takes a camera and a light."""

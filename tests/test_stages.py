@@ -90,7 +90,7 @@ def test_a_failing_stage_in_a_command_leaves_no_output(tmp_path, monkeypatch):
     assert not _threads()
 
 
-@pytest.mark.parametrize("command", ["insert-ad", "propagate", "track"])
+@pytest.mark.parametrize("command", ["insert-ad", "propagate", "track", "ar"])
 @pytest.mark.long
 def test_staged_and_one_after_another_write_the_same_bytes(tmp_path, command):
     import cv2
@@ -102,14 +102,14 @@ def test_staged_and_one_after_another_write_the_same_bytes(tmp_path, command):
 
     d, _, _ = _film(tmp_path, bent=True)
     args = {"insert-ad": ["--marker", d / "poster.png", "--ad", d / "ad.png"],
-            "track": ["--marker", d / "poster.png"]}.get(command)
+            "track": ["--marker", d / "poster.png"], "ar": ["--marker", d / "poster.png"]}.get(command)
     if command == "propagate":
         key = next(iter(read_frames(d / "clip.mp4"))).copy()
         cv2.circle(key, (150, 110), 14, (255, 0, 0), -1)
         save_image(d / "edit.png", key)
         args = ["--marker", d / "edit.png", "--keyframe", "0"]
     suffix = ".json" if command == "track" else ".mp4"
-    extra = ["--export", "stmap"] if command != "propagate" else []
+    extra = {"propagate": [], "ar": ["--export", "camera"]}.get(command, ["--export", "stmap"])
     outs = []
     for jobs in (1, 2):
         out = tmp_path / f"out{jobs}{suffix}"
