@@ -172,12 +172,31 @@ def shutter_poses(frames: tuple[CameraFrame, ...], i: int, shutter: float, K: np
 # ------------------------------------------------------------------------------- the command
 
 def _covered_frame(drawn, shape: tuple[int, int]) -> tuple[np.ndarray, tuple | None]:
-    """The matte over the whole frame (1: something covers the marker), and its region."""
+    """The matte over the whole frame (1: something covers the marker), and its region, made
+    whole for the model: the matte of an occluder can come in pieces (holes, bites), and a
+    model seen through them would show as fragments over the occluder."""
     covered = np.zeros(shape, np.float32)
     if drawn.roi is not None and drawn.matte is not None:
         x0, y0, x1, y1 = drawn.roi
-        covered[y0:y1, x0:x1] = drawn.matte
+        covered[y0:y1, x0:x1] = whole(drawn.matte)
     return covered, drawn.roi
+
+
+MATTE_CLOSE = 0.04     # gaps in an occluder's matte closed up to this share of the frame's width
+
+
+def whole(matte: np.ndarray) -> np.ndarray:
+    """``matte`` ``(h, w)`` in [0, 1] with each covered blob made one piece: gaps between its
+    pieces closed (``MATTE_CLOSE``) and holes filled; soft edges kept where nothing changed."""
+    hard = (matte > 0.5).astype(np.uint8)
+    if not hard.any():
+        return matte
+    k = max(3, int(round(MATTE_CLOSE * max(matte.shape))) | 1)
+    closed = cv2.morphologyEx(hard, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    outside = np.pad(1 - closed, 1, constant_values=1)
+    cv2.floodFill(outside, None, (0, 0), 2)          # what the border reaches is not a hole
+    filled = (outside[1:-1, 1:-1] != 2).astype(np.float32)
+    return np.maximum(matte, filled)
 
 
 class _Light:

@@ -209,3 +209,20 @@ def test_the_light_is_filtered_and_the_shutter_spans_the_frame_s_motion():
     assert len(poses) > 2
     assert np.allclose(np.mean([p[1] for p in poses], axis=0), moving[1].t, atol=1e-9)
     assert np.ptp([p[1][0] for p in poses]) == pytest.approx(0.5 * 0.05, rel=1e-6)   # half the frame's move
+
+
+def test_an_occluder_s_matte_in_pieces_hides_the_model_as_one_piece():
+    """The matte of a card can come with holes and bites; the model must not show through them
+    as fragments. Holes are filled and near pieces joined; what is far apart stays apart, and a
+    blob that reaches the region's edge leaves the marker beside it uncovered."""
+    from markeredit.ar import whole
+
+    m = np.zeros((200, 300), np.float32)
+    m[40:160, 40:140] = 1.0
+    m[80:120, 80:100] = 0.0          # a hole in the card's matte
+    m[40:160, 144:170] = 1.0         # a piece of it, 4 px off
+    m[40:160, 260:300] = 1.0         # another occluder at the region's edge, far away
+    w = whole(m)
+    assert w[100, 90] == 1.0 and w[100, 142] == 1.0
+    assert w[100, 220] == 0.0 and w[10, 10] == 0.0 and w[100, 250] == 0.0
+    assert np.array_equal(whole(np.zeros((50, 50), np.float32)), np.zeros((50, 50), np.float32))
