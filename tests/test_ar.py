@@ -16,6 +16,20 @@ from nm_core.synth.posters import make_poster
 pytest.importorskip("moderngl")
 
 
+def _can_draw() -> str | None:
+    from markeredit.raster import check_gl
+
+    try:
+        check_gl()
+    except RuntimeError as e:
+        return str(e)
+    return None
+
+
+_NO_GL = _can_draw()
+pytestmark = pytest.mark.skipif(_NO_GL is not None, reason=f"no OpenGL here: {_NO_GL}")
+
+
 def _camera(tilt: float = 0.5, distance: float = 2.2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """K, R, t of a 320x240 camera looking at the centre of a 1 x 0.75 marker from above its
     bottom edge, tilted by ``tilt`` radians."""
