@@ -322,9 +322,10 @@ def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.Pat
                 ex.add(i, [_marker_frame(s, info.fps, (hm, wm), seen)])
             bar.update(1)
         cam = solve_camera(sightings, info.width, info.height, info.fps, (wm, hm), camera)
-        if cam.focal_source == "default" and ex is None:
-            log.warning(f"{video}: too little perspective in the clip to tell the focal length; the camera "
-                        f"has a {camera.default_fov:g} degree field of view across the frame (--focal sets it)")
+        for line in cam.warnings(str(video), camera.default_fov):
+            log.warning(line)
+        if ex is not None:
+            ex.solved[0] = cam       # the export writes this camera, not one solved again
         measure = Renderer([Surface(marker, Layer(marker, np.ones((hm, wm), np.float32)))], render)
 
         def measured(frames):
@@ -383,8 +384,13 @@ def _debug(view: np.ndarray, cam: CameraTrack, i: int, mesh: Mesh) -> np.ndarray
     base[2] = 0.0
     unit = 0.5 * max(float(np.ptp(mesh.positions[:, 0])), 1e-6)
     ends = base + np.array([[0, 0, 0], [unit, 0, 0], [0, unit, 0], [0, 0, -unit]])
-    p = (ends @ f.R.T + f.t) @ cam.K.T
+    c = ends @ f.R.T + f.t
+    if (c[:, 2] <= 1e-6).any():
+        return img                           # an axis reaches behind the camera: not drawn
+    p = c @ cam.K.T
     p = p[:, :2] / p[:, 2:]
+    if np.abs(p).max() > 1e5:
+        return img
     for k, colour in ((1, (255, 60, 60)), (2, (60, 255, 60)), (3, (80, 160, 255))):
         cv2.line(img, tuple(int(v) for v in p[0]), tuple(int(v) for v in p[k]), colour, 2, cv2.LINE_AA)
     return img

@@ -22,7 +22,10 @@ DEFAULT_FOV_DEG = 60.0       # across the frame, where the clip cannot tell the 
 FOCAL_RANGE = (0.25, 12.0)   # the focal lengths searched, in frame widths (about 90 to 5 degrees across)
 FOCAL_GRID = 33              # focal lengths tried over FOCAL_RANGE before the golden-section search
 FOCAL_PROBE = 1.3            # a focal length this far off ...
-FOCAL_EVIDENCE_PX = 0.1      # ... must add this much error (px) to the fit for the clip to tell it
+FOCAL_EVIDENCE_PX = 0.1      # ... must add this much error (px) to the fit for the clip to tell it,
+FOCAL_EVIDENCE_SHARE = 0.5   # and at least this share of the fit's own error (a loose fit tells less)
+MIN_CALIBRATION_FRAMES = 3   # fewer views of the marker do not tell a focal length
+LOOSE_FIT_PX = 1.0           # a camera that fits the marker's points worse than this says so
 CALIBRATION_FRAMES = 60      # the frames with the most perspective that calibrate the focal length
 OUTLIER_SHARE = 0.1          # the worst-fitting calibration frames left out (bad tracks)
 SMOOTH_RADIUS = 2            # frames each side of the zero-lag pose filter (a local quadratic)
@@ -93,6 +96,22 @@ class CameraTrack:
     @property
     def focal(self) -> float:
         return float(self.K[0, 0])
+
+    def warnings(self, name: str, default_fov: float) -> list[str]:
+        """What a user must know of this camera, one line each: no frame to solve it in, a
+        focal length the clip could not tell, a loose fit."""
+        seen = [f.rmse for f in self.frames if f.visible]
+        if not seen:
+            return [f"{name}: the marker was not found in any frame: no camera"]
+        out = []
+        if self.focal_source == "default":
+            out.append(f"{name}: too little perspective in the clip to tell the focal length; the camera has a "
+                       f"{default_fov:g} degree field of view across the frame (--focal sets it)")
+        fit = float(np.median(seen))
+        if fit > LOOSE_FIT_PX:
+            out.append(f"{name}: the camera fits the marker only to {fit:.1f} px (median frame): the marker may "
+                       f"not be flat, or its corners placed loosely")
+        return out
 
     def project(self, frame: CameraFrame, X: np.ndarray) -> np.ndarray:
         """World points ``(N, 3)`` in ``frame``'s pixels ``(N, 2)``."""
@@ -217,10 +236,11 @@ def _cost(focal: float, width: int, height: int, views: Sequence[_View]) -> floa
 def estimate_focal(views: Sequence[_View], width: int, height: int) -> tuple[float, bool]:
     """The focal length (px) that best explains the calibration frames, and whether the clip
     tells it: a focal ``FOCAL_PROBE`` times longer or shorter must fit visibly worse
-    (``FOCAL_EVIDENCE_PX``), which takes a marker seen at an angle."""
+    (``FOCAL_EVIDENCE_PX``, and ``FOCAL_EVIDENCE_SHARE`` of the best fit's own error), which
+    takes a marker seen at an angle in at least ``MIN_CALIBRATION_FRAMES`` frames."""
     K0 = intrinsics(width, width, height)
     ranked = sorted(views, key=lambda v: -_tilt(K0, v))[:CALIBRATION_FRAMES]
-    if not ranked:
+    if len(ranked) < MIN_CALIBRATION_FRAMES:
         return float(width), False
     logs = np.linspace(math.log(FOCAL_RANGE[0] * width), math.log(FOCAL_RANGE[1] * width), FOCAL_GRID)
     costs = [_cost(math.exp(g), width, height, ranked) for g in logs]
@@ -245,7 +265,7 @@ def estimate_focal(views: Sequence[_View], width: int, height: int) -> tuple[flo
     excess = math.sqrt(max(0.0, min(_cost(focal * FOCAL_PROBE, width, height, ranked),
                                     _cost(focal / FOCAL_PROBE, width, height, ranked)) - best))
     at_edge = k in (0, len(logs) - 1)
-    return focal, excess >= FOCAL_EVIDENCE_PX and not at_edge
+    return focal, excess >= max(FOCAL_EVIDENCE_PX, FOCAL_EVIDENCE_SHARE * math.sqrt(best)) and not at_edge
 
 
 def _smoothed(frames: list[CameraFrame], views: dict[int, _View], K: np.ndarray) -> list[CameraFrame]:

@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("ar", help="stand a 3-D model on the marker in every frame",
                        epilog="example: markeredit ar clip.mp4 --marker poster.png -o ar.mp4\n"
                               "         markeredit ar clip.mp4 --marker poster.png --model robot.glb --scale 0.5 "
-                              "--offset 0,0.1,0 -o ar.mp4 --export camera")
+                              "--offset 0,0,-0.1 -o ar.mp4 --export camera")
     r.add_argument("video")
     r.add_argument("--marker", action="append", help="picture of the marker the model stands on (or --corners)")
     r.add_argument("-o", "--output", required=True, help="output video (.mp4)")
@@ -241,7 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the marker's width; --marker-width sets the world's units)")
     r.add_argument("--offset", type=_xyz, default=(0.0, 0.0, 0.0),
                    help="X,Y,Z: move the model from the marker's centre, in the marker's world: X along its top "
-                        "edge, Y down its left edge, Z into it (a negative Z lifts the model)")
+                        "edge, Y down its left edge, Z into it (a negative Z lifts the model; write --offset=-0.2,0,0 "
+                        "when the first value is negative)")
     for flag, what in (("--shadow", "a soft contact shadow on the marker under the model"),
                        ("--motion-blur", "the model blurred over the shutter as the frame's motion is"),
                        ("--occlusion", "what covers the marker stays in front of the model's base"),
@@ -460,15 +461,16 @@ def _render_options(a):
                          motion_blur=a.motion_blur == "on", grain=a.grain == "on", judge=judge)
 
 
-def _camera(a, width: int):
-    """How --export camera solves the camera, from the options."""
+def _camera(a, width: int, exported: bool = True):
+    """How the camera is solved, from the options (``exported``: only for --export camera, as
+    on track; ar always solves one)."""
     from .camera import CameraConfig
 
     if (a.focal_mm is None) != (a.sensor_mm is None):
         raise ValueError("--focal-mm and --sensor-mm go together (or give --focal in pixels)")
     if a.focal is not None and a.focal_mm is not None:
         raise ValueError("give --focal or --focal-mm with --sensor-mm, not both")
-    if "camera" not in a.export and (a.focal, a.focal_mm, a.marker_width) != (None, None, 1.0):
+    if exported and "camera" not in a.export and (a.focal, a.focal_mm, a.marker_width) != (None, None, 1.0):
         raise ValueError("--focal, --focal-mm, --sensor-mm and --marker-width are for --export camera")
     focal = a.focal if a.focal_mm is None else a.focal_mm / a.sensor_mm * width
     return CameraConfig(focal=focal, marker_width=a.marker_width)
@@ -579,7 +581,7 @@ def cmd_ar(a) -> int:
     inputs = (*(a.marker or ()), *((a.model,) if a.model else ()), *_fix_files(a))
     run = _run_options(a, inputs)
     with landing_with_markers(a, m, run):
-        r = render_ar(a.video, m.pictures[0], a.output, _matcher(a), model, config, camera=_camera(a, info.width),
+        r = render_ar(a.video, m.pictures[0], a.output, _matcher(a), model, config, camera=_camera(a, info.width, exported=False),
                       run=run, keys=m.keys, debug=a.debug, exports=_exports(a))
     return _report(a, "model drawn in", r.tallies, r.frames, a.output, m.names)
 

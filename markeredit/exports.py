@@ -27,7 +27,7 @@ from nm_core.images import save_image
 from nm_core.outputs import (OutputError, OutputGroup, atomic_output, check_output, check_outputs,
                              check_writable, current_umask, output_group, remove_stale_parts)
 
-from .camera import CameraConfig, Sighting, solve_camera
+from .camera import CameraConfig, CameraTrack, Sighting, solve_camera
 from .camera_export import camera_files
 from .track import FrameTrack
 
@@ -553,6 +553,7 @@ class Exports:
         if "camera" in self.formats and (pictures is None or len(pictures) != len(marker_sizes)):
             raise ValueError("the camera export needs each marker's picture (pictures=)")
         self.camera, self.pictures = camera, list(pictures) if pictures is not None else None
+        self.solved: dict[int, CameraTrack] = {}   # marker k's camera, where the caller solved it already
         self.sightings: list[list[Sighting]] = [[] for _ in marker_sizes]
         self.fps, self.frame_size, self.first_frame = fps, tuple(frame_size), first_frame
         self.marker_sizes = [tuple(s) for s in marker_sizes]
@@ -629,11 +630,11 @@ class Exports:
         """Marker k's camera, solved over the whole track: its files' texts (the marker's
         picture, which they texture the marker with, is written here)."""
         w, h = self.frame_size
-        cam = solve_camera(self.sightings[k], w, h, self.fps, self.marker_sizes[k], self.camera)
-        if cam.focal_source == "default":
-            log.warning(f"{self.names[k]}: too little perspective in the clip to tell the focal length; the "
-                        f"camera has a {self.camera.default_fov:g} degree field of view across the frame "
-                        f"(--focal sets it)")
+        cam = self.solved.get(k)
+        if cam is None:
+            cam = solve_camera(self.sightings[k], w, h, self.fps, self.marker_sizes[k], self.camera)
+            for line in cam.warnings(self.names[k], self.camera.default_fov):
+                log.warning(line)
         paths = self._files["camera", k]
         with atomic_output(paths[-1], inputs=self.inputs, overwrite=self.overwrite) as t:
             save_image(t, self.pictures[k])

@@ -36,11 +36,6 @@ class Mesh:
     faces: np.ndarray
 
     @property
-    def lowest(self) -> float:
-        """How far the model's lowest point is from the plane z = 0 it stands on (world units)."""
-        return float(self.positions[:, 2].max())
-
-    @property
     def height(self) -> float:
         """The model's height over the plane (world units)."""
         return float(self.positions[:, 2].max() - self.positions[:, 2].min())
