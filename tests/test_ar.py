@@ -155,9 +155,21 @@ def _frames(path) -> list[np.ndarray]:
     return [f for f in iio.imiter(path)]
 
 
+def _box(aspect: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the default box must stand on a marker 1 wide and ``aspect`` tall, written out here
+    (not from ``model3d.place``): 0.4 wide and deep at the marker's centre, 0.24 tall (up is -Z);
+    its 8 corners, and the 4 of its flat top inside the bevel."""
+    x0, x1, y0, y1 = 0.3, 0.7, aspect / 2 - 0.2, aspect / 2 + 0.2
+    corners = np.array([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (0.0, -0.24)])
+    b = 0.032
+    top = np.array([[x0 + b, y0 + b, -0.24], [x1 - b, y0 + b, -0.24], [x1 - b, y1 - b, -0.24], [x0 + b, y1 - b, -0.24]])
+    return corners, top
+
+
 def test_ar_stands_the_model_on_the_marker_in_every_frame(posed_clip, tmp_path):
-    """The default box is drawn where the true camera puts it, and the frame is left as it was
-    away from it (and its shadow); the output keeps the clip's frames, size and sound."""
+    """Through the render's true camera: the frame changes over the box's silhouette and not
+    away from it, the box's top (orange) faces up where the true camera sees it, and the output
+    keeps the clip's frames, size and sound."""
     from markeredit.video import probe
 
     d, path = posed_clip
@@ -168,16 +180,26 @@ def test_ar_stands_the_model_on_the_marker_in_every_frame(posed_clip, tmp_path):
     assert "model drawn in 16 of 16 frames" in r.stdout
     info = probe(out)
     assert (info.frames, info.width, info.height, info.audio) == (FRAMES, W, H, True)
-    mesh = place(default_model(), (1.0, MH / MW))
+    corners, top = _box(MH / MW)
     for k, (before, after) in enumerate(zip(_frames(d / "clip.mp4"), _frames(out))):
-        p = project(path.K, path.R[k], path.t[k], mesh.positions)
         hull = np.zeros((H, W), np.uint8)
-        cv2.fillConvexPoly(hull, cv2.convexHull(p.round().astype(np.int32)), 1)
+        cv2.fillConvexPoly(hull, cv2.convexHull(project(path.K, path.R[k], path.t[k], corners).round().astype(np.int32)), 1)
+        changed = np.abs(after.astype(int) - before.astype(int)).max(-1) > 40
         inside = cv2.erode(hull, np.ones((5, 5), np.uint8)).astype(bool)
-        away = ~cv2.dilate(hull, np.ones((25, 25), np.uint8)).astype(bool)
-        diff = np.abs(after.astype(int) - before.astype(int)).mean(-1)
-        assert diff[inside].mean() > 25, (k, diff[inside].mean())
-        assert diff[away].mean() < 2.5, (k, diff[away].mean())     # the codec's own change
+        near = cv2.dilate(hull, np.ones((9, 9), np.uint8)).astype(bool)
+        assert changed[inside].mean() > 0.9, (k, changed[inside].mean())
+        assert changed[~near].sum() < 0.02 * hull.sum(), (k, changed[~near].sum())
+        face = np.zeros((H, W), np.uint8)
+        q = project(path.K, path.R[k], path.t[k], top)
+        cv2.fillConvexPoly(face, q.round().astype(np.int32), 1)
+        face = cv2.erode(face, np.ones((3, 3), np.uint8)).astype(bool)
+        rgb = after[face].astype(int)
+        orange = (rgb[:, 0] > 150) & (rgb[:, 0] - rgb[:, 2] > 80)
+        assert orange.mean() > 0.9, (k, orange.mean())
+        ys, xs = np.nonzero(face)
+        drawn = np.argwhere((after[..., 0].astype(int) > 150) & (after[..., 0].astype(int) - after[..., 2] > 80)
+                            & changed & cv2.dilate(face.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool))
+        assert np.abs(drawn.mean(0) - [ys.mean(), xs.mean()]).max() < 1.5, (k, drawn.mean(0), ys.mean(), xs.mean())
 
 
 @pytest.mark.parametrize("args, says", [
