@@ -204,15 +204,20 @@ def test_ar_stands_the_model_on_the_marker_in_every_frame(posed_clip, tmp_path):
 
 @pytest.mark.parametrize("args, says", [
     (["--model", "nowhere.glb"], "nowhere.glb: no such model file"),
+    (["--model", "garbage.glb"], "garbage.glb: not a model that can be read"),
+    (["--model", "points.obj"], "points.obj: the model has no faces"),
     (["--offset", "1,2"], "expected X,Y,Z"),
     (["--scale", "-2"], "expected a positive number"),
+    (["--focal-mm", "35"], "--focal-mm and --sensor-mm go together"),
 ])
 def test_ar_refuses_bad_options_in_one_line(posed_clip, tmp_path, args, says):
     d, _ = posed_clip
+    (tmp_path / "garbage.glb").write_bytes(b"glTF" + bytes(range(256)) * 4)
+    (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     r = run_cli("markeredit", "ar", d / "clip.mp4", "--marker", d / "marker.png", "-o", tmp_path / "o.mp4",
                 "--quiet", *args, cwd=tmp_path)
     assert r.returncode != 0 and says in r.stderr, r.stderr
-    assert "Traceback" not in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) <= 2   # (a usage line)
     assert not (tmp_path / "o.mp4").exists()
 
 
