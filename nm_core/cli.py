@@ -368,8 +368,17 @@ class _Format(logging.Formatter):
         return text
 
 
+class _OwnStop(logging.Filter):
+    """imageio-ffmpeg's note that it killed an ffmpeg we had asked to stop and that was slow to
+    exit (a busy machine, after Ctrl-C): our own doing, not the user's to read."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "had to kill ffmpeg" not in record.getMessage()
+
+
 def setup_logging(prog: str, verbose: bool) -> logging.Logger:
-    """Diagnostics of the nm_core and markeredit libraries and CLIs on stderr, as ``prog``'s."""
+    """Diagnostics of the nm_core and markeredit libraries and CLIs on stderr, as ``prog``'s,
+    and imageio-ffmpeg's warnings in the same form (without Python's bare fallback)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_Format(prog))
     for name in ("nm_core", "markeredit"):
@@ -377,6 +386,11 @@ def setup_logging(prog: str, verbose: bool) -> logging.Logger:
         lg.handlers[:] = [handler]
         lg.setLevel(logging.DEBUG if verbose else logging.INFO)
         lg.propagate = False
+    ff = logging.getLogger("imageio_ffmpeg")
+    ff.handlers[:] = [handler]
+    ff.filters[:] = [_OwnStop()]
+    ff.setLevel(logging.WARNING)
+    ff.propagate = False
     return logging.getLogger(prog)
 
 

@@ -471,6 +471,20 @@ def main():
     assert (r.returncode, r.stderr, r.stdout) == (130, "x: error: interrupted\n", "")
 
 
+def test_ffmpeg_killed_after_we_asked_it_to_stop_is_not_the_user_s_line(capsys):
+    """imageio-ffmpeg notes that it had to kill an ffmpeg slow to stop (after Ctrl-C on a busy
+    machine): the command's one line must stay one. Its other warnings read as ours."""
+    import logging
+
+    from nm_core.cli import setup_logging
+
+    setup_logging("markeredit", False)
+    logging.getLogger("imageio_ffmpeg").warning("We had to kill ffmpeg to stop it.")
+    logging.getLogger("imageio_ffmpeg").warning("input image is not divisible by macro_block_size")
+    err = capsys.readouterr().err
+    assert err == "markeredit: warning: input image is not divisible by macro_block_size\n", err
+
+
 # ---------------------------------------------------------------------------- training
 def test_train_refuses_no_steps_and_a_missing_checkpoint(tmp_path):
     for steps in (0, -3):
