@@ -210,6 +210,7 @@ def test_ar_stands_the_model_on_the_marker_in_every_frame(posed_clip, tmp_path):
     (["--scale", "-2"], "expected a positive number"),
     (["--focal-mm", "35"], "--focal-mm and --sensor-mm go together"),
 ])
+@pytest.mark.long
 def test_ar_refuses_bad_options_in_one_line(posed_clip, tmp_path, args, says):
     d, _ = posed_clip
     (tmp_path / "garbage.glb").write_bytes(b"glTF" + bytes(range(256)) * 4)

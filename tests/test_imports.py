@@ -13,6 +13,7 @@ MODULES = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffi
 
 
 @pytest.mark.parametrize("module", MODULES)
+@pytest.mark.long
 def test_module_imports_first_in_a_fresh_interpreter(module):
     r = subprocess.run([sys.executable, "-c", f"import {module}"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr.strip().splitlines()[-1:]
