@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
 import imageio.v3 as iio
 import numpy as np
 
+from ar_speed import timed     # a markeredit command, timed
 from markeredit.model3d import FOOTPRINT
 
 # The marker's outer corners in frame 0 (top-left, top-right, bottom-right, bottom-left), by eye.
@@ -32,14 +30,6 @@ CORNERS = {
     "bruegel.mp4": "185,188,520,158,525,408,208,443",
     "street_sign_720p.mp4": "432,216,741,211,741,700,432,700",
 }
-
-
-def cli(*args) -> float:
-    t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "markeredit", *map(str, args)], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise RuntimeError(r.stderr)
-    return time.perf_counter() - t0
 
 
 def slide(track: Path) -> dict:
@@ -87,11 +77,11 @@ def main() -> None:
             print(f"{name}: not in {a.data}, left out")
             continue
         stem = video.stem
-        cli("track", video, f"--corners={corners}", "--keyframe", "0", "-o", out / f"{stem}.json", "--export", "camera",
-            "--overwrite", "--quiet")
+        timed("track", video, f"--corners={corners}", "--keyframe", "0", "-o", out / f"{stem}.json", "--export",
+              "camera", "--overwrite", "--quiet")
         s = slide(out / f"{stem}.json")
-        secs = cli("ar", video, f"--corners={corners}", "--keyframe", "0", "-o", out / f"{stem}_ar.mp4", "--overwrite",
-                   "--quiet")
+        secs = timed("ar", video, f"--corners={corners}", "--keyframe", "0", "-o", out / f"{stem}_ar.mp4",
+                     "--overwrite", "--quiet")
         frames = [f for f in iio.imiter(out / f"{stem}_ar.mp4")]
         s["fps"], s["name"], s["frames"] = len(frames) / secs, name, len(frames)
         rows.append(s)

@@ -30,6 +30,7 @@ import cv2
 import imageio_ffmpeg
 import numpy as np
 
+from nm_core.geometry import scale_matrix
 from nm_core.images import save_image
 from nm_core.synth.camera_path import CameraPathConfig, camera_path, homography_at
 from nm_core.synth.pool import ImagePool
@@ -45,7 +46,7 @@ def film(poster: np.ndarray, backdrop: np.ndarray, Hs: list[np.ndarray]) -> np.n
     """The poster over the backdrop at each homography, averaged (a shutter open over them),
     each rendered ``SUPERSAMPLE`` times finer and area-averaged. float32 (H, W, 3)."""
     S = SUPERSAMPLE
-    up = np.array([[S, 0, (S - 1) / 2], [0, S, (S - 1) / 2], [0, 0, 1]])
+    up = scale_matrix(S, S)
     out = np.zeros((H, W, 3), np.float32)
     for Hm in Hs:
         Hb = up @ Hm

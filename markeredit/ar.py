@@ -22,16 +22,18 @@ import cv2
 import numpy as np
 
 from nm_core.correspondence import Matcher
+from nm_core.geometry import plane_homography
 from nm_core.outputs import output_group
 
 from .camera import CameraConfig, CameraFrame, CameraTrack, Sighting, solve_camera
 from .composite import Layer
 from .debugview import debug_frame
+from .exports import MarkerFrame
 from .handoff import open_exports, sighting
 from .model3d import Mesh, default_model, place
 from .options import RenderOptions, RunOptions
 from .pipeline import RunSummary, _bar, _check_keys, _clip, _compositing, _staged, _video_out
-from .raster import KEY, Rasterizer, check_gl
+from .raster import KEY, Rasterizer, check_gl, pixel_region
 from .render import Renderer, Surface
 from .timeline import Keys, StateStore
 from .track import frame_record
@@ -135,7 +137,7 @@ def contact_shadow(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
     reach = max(SHADOW_REACH * mesh.height, 1e-9)
     dark = d.alpha * np.exp(-np.maximum(d.height, 0) / reach)
     dark = cv2.GaussianBlur(dark.astype(np.float32), (0, 0), 0.05 * SHADOW_SIZE)
-    to_map = K @ np.column_stack([R[:, 0], R[:, 1], t])   # the plane (X, Y, 1) -> map pixels
+    to_map = plane_homography(K, R, t)           # the plane (X, Y, 1) -> map pixels
     return np.clip(dark, 0, 1), np.linalg.inv(to_map)
 
 
@@ -230,10 +232,7 @@ def _shadow_region(Hm: np.ndarray, n: int, size: tuple[int, int]) -> tuple[int, 
     c = np.array([[0, 0, 1], [n, 0, 1], [n, n, 1], [0, n, 1]], np.float64) @ Hm.T
     if (c[:, 2] <= 1e-12).any():
         return 0, 0, *size
-    p = c[:, :2] / c[:, 2:]
-    x0, y0 = np.maximum(np.floor(p.min(0)).astype(int) - 1, 0)
-    x1, y1 = np.minimum(np.ceil(p.max(0)).astype(int) + 2, size)
-    return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+    return pixel_region(c[:, :2] / c[:, 2:], size, 1)
 
 
 def draw_model(frame: np.ndarray, raster: Rasterizer, cam: CameraTrack, i: int, shutter: float,
@@ -243,8 +242,7 @@ def draw_model(frame: np.ndarray, raster: Rasterizer, cam: CameraTrack, i: int, 
     model and its shadow cover is touched)."""
     f = cam.frames[i]
     H, W = frame.shape[:2]
-    poses = shutter_poses(cam.frames, i, shutter, cam.K, mesh.positions.mean(0).astype(np.float64)) \
-        if config.motion_blur else [(f.R, f.t)]
+    poses = shutter_poses(cam.frames, i, shutter, cam.K, raster.centre) if config.motion_blur else [(f.R, f.t)]
     gain = light.gain if config.relight else np.ones(3)
     key = key_light(light.slope) if config.relight else np.asarray(KEY)
     draws = [raster.draw(cam.K, R, t, gain, key) for R, t in poses]
@@ -254,7 +252,7 @@ def draw_model(frame: np.ndarray, raster: Rasterizer, cam: CameraTrack, i: int, 
             region = _union(region, d.roi)
     if shadow is not None:
         dark, map_to_world = shadow
-        Hm = cam.K @ np.column_stack([f.R[:, 0], f.R[:, 1], f.t]) @ map_to_world
+        Hm = plane_homography(cam.K, f.R, f.t) @ map_to_world
         region = _union(region, _shadow_region(Hm, dark.shape[0], (W, H)))
     if region is None:
         return frame
@@ -319,7 +317,7 @@ def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.Pat
             seen = sighting(s)
             sightings.append(seen if seen is not None else Sighting(i, s.homography if s.visible else None))
             if ex is not None:
-                ex.add(i, [_marker_frame(s, info.fps, (hm, wm), seen)])
+                ex.add(i, [MarkerFrame(frame_record(s, info.fps, (hm, wm)), sighting=seen)])
             bar.update(1)
         cam = solve_camera(sightings, info.width, info.height, info.fps, (wm, hm), camera)
         for line in cam.warnings(str(video), camera.default_fov):
@@ -364,12 +362,6 @@ def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.Pat
                 dbg.write(view)
             bar.update(1)
     return RunSummary(info.frames, [tally])
-
-
-def _marker_frame(state, fps: float, marker_hw: tuple[int, int], seen: Sighting | None):
-    from .exports import MarkerFrame
-
-    return MarkerFrame(frame_record(state, fps, marker_hw), sighting=seen)
 
 
 def _debug(view: np.ndarray, cam: CameraTrack, i: int, mesh: Mesh) -> np.ndarray:

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from nm_core.geometry import apply_homography, intrinsics, marker_to_world
+
 DEFAULT_FOV_DEG = 60.0       # across the frame, where the clip cannot tell the focal length
 FOCAL_RANGE = (0.25, 12.0)   # the focal lengths searched, in frame widths (about 90 to 5 degrees across)
 FOCAL_GRID = 33              # focal lengths tried over FOCAL_RANGE before the golden-section search
@@ -125,20 +127,9 @@ class CameraTrack:
         return np.array([[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0]], np.float64)
 
 
-def intrinsics(focal: float, width: int, height: int) -> np.ndarray:
-    """``(3, 3)`` intrinsics: square pixels, the principal point at the frame's centre."""
-    return np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], np.float64)
-
-
 def focal_from_fov(fov_deg: float, width: int) -> float:
     """The focal length (px) that gives a field of view of ``fov_deg`` across ``width`` pixels."""
     return width / 2 / math.tan(math.radians(fov_deg) / 2)
-
-
-def marker_to_world(marker_size: tuple[int, int], marker_width: float) -> np.ndarray:
-    """``(3, 3)``: marker pixels (u, v, 1) -> world (X, Y, 1) on the plane z = 0."""
-    s = marker_width / marker_size[0]
-    return np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1]], np.float64)
 
 
 def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -204,9 +195,7 @@ def _views(sightings: Sequence[Sighting], marker_size: tuple[int, int], marker_w
             wm, hm = marker_size
             g = np.stack(np.meshgrid(np.linspace(-0.5, wm - 0.5, HOMOGRAPHY_POINTS),
                                      np.linspace(-0.5, hm - 0.5, HOMOGRAPHY_POINTS)), -1).reshape(-1, 2)
-            uv = g
-            p = np.c_[g, np.ones(len(g))] @ np.asarray(s.homography, np.float64).T
-            x = p[:, :2] / p[:, 2:3]
+            uv, x = g, apply_homography(np.asarray(s.homography, np.float64), g)
         XY = np.c_[uv, np.ones(len(uv))] @ A.T
         views.append(_View(s.index, H, np.c_[XY[:, :2], np.zeros(len(uv))], x))
     return views

@@ -98,6 +98,16 @@ def _context():
                        f"llvmpipe driver do on a CPU): {errors[-1]}")
 
 
+def pixel_region(p: np.ndarray, size: tuple[int, int], margin: int) -> tuple[int, int, int, int] | None:
+    """The region (x0, y0, x1, y1), x1 and y1 excluded, of a frame of ``size`` (w, h) that the
+    points ``p`` ``(N, 2)`` span, ``margin`` pixels wider each way; None where that is off the
+    frame."""
+    x0, y0 = np.floor(p.min(0)).astype(int) - margin
+    x1, y1 = np.ceil(p.max(0)).astype(int) + margin + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, size[0]), min(y1, size[1])
+    return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+
+
 def check_gl() -> None:
     """Raise the one-line error ``Rasterizer`` would, where this machine cannot draw."""
     _context().release()
@@ -136,11 +146,7 @@ class Rasterizer:
         c = self.box @ R.T + t
         if (c[:, 2] <= 1e-9).any():
             return 0, 0, w, h
-        p = c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
-        x0, y0 = np.floor(p.min(0)).astype(int) - MARGIN
-        x1, y1 = np.ceil(p.max(0)).astype(int) + MARGIN + 1
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-        return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+        return pixel_region(c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2], self.size, MARGIN)
 
     def draw(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, gain=(1.0, 1.0, 1.0),
              key=KEY) -> Drawn:

@@ -132,6 +132,26 @@ def centre_scale(H: np.ndarray, h: int, w: int) -> np.float64:
     return np.sqrt(abs(ax * by - ay * bx))
 
 
+def intrinsics(focal: float, width: int, height: int) -> np.ndarray:
+    """``(3, 3)`` pinhole intrinsics: square pixels, the principal point at the frame's centre
+    ``((width - 1) / 2, (height - 1) / 2)`` in the pixel-centre convention."""
+    return np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], np.float64)
+
+
+def marker_to_world(marker_size: tuple[int, int], marker_width: float) -> np.ndarray:
+    """``(3, 3)``: marker pixels (u, v, 1) -> world (X, Y, 1) on the marker's plane z = 0, the
+    marker ``marker_width`` wide: pixel centre (u, v) is at ((u + 0.5) s, (v + 0.5) s),
+    s = marker_width / marker pixels across (``marker_size`` (w, h))."""
+    s = marker_width / marker_size[0]
+    return np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1]], np.float64)
+
+
+def plane_homography(K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(3, 3)``: the world plane z = 0, (X, Y, 1), -> pixels of the camera ``K [R | t]``
+    (``x_cam = R @ X + t``): ``K [r1 r2 t]``."""
+    return K @ np.column_stack([R[:, 0], R[:, 1], t])
+
+
 def scale_matrix(sx: float, sy: float) -> np.ndarray:
     """Homography that resizes an image by ``(sx, sy)`` under the pixel-centre convention.
 

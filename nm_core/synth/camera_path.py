@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import intrinsics, marker_to_world, plane_homography
+
 
 @dataclass(frozen=True)
 class CameraPathConfig:
@@ -52,9 +54,7 @@ def homography_at(K: np.ndarray, R: np.ndarray, t: np.ndarray, marker_size: tupl
                   width: float) -> np.ndarray:
     """The homography a pose gives marker pixels: pixel centre (u, v) is at world
     ((u + 0.5) s, (v + 0.5) s, 0) with s = width / marker pixels across."""
-    s = width / marker_size[0]
-    A = np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1]])
-    H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+    H = plane_homography(K, R, t) @ marker_to_world(marker_size, width)
     return H / H[2, 2]
 
 
@@ -91,7 +91,7 @@ def camera_path(seed: int, aspect: float, config: CameraPathConfig = CameraPathC
     w, h = config.size
     n = config.frames
     f = math.exp(rng.uniform(math.log(config.focal[0]), math.log(config.focal[1])))
-    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    K = intrinsics(f, w, h)
     centre = np.array([width / 2, width * aspect / 2, 0.0])
     distance = f * width / (config.fill * w)
     tilt = np.radians(config.tilt) * (0.55 + 0.45 * _wave(rng, n, config.speed))
