@@ -317,7 +317,7 @@ def render_ar(video: str | os.PathLike, marker: np.ndarray, output: str | os.Pat
             seen = sighting(s)
             sightings.append(seen if seen is not None else Sighting(i, s.homography if s.visible else None))
             if ex is not None:
-                ex.add(i, [MarkerFrame(frame_record(s, info.fps, (hm, wm)), sighting=seen)])
+                ex.add(i, [MarkerFrame(frame_record(s, info.fps, (hm, wm)))])   # its camera: ``cam`` below
             bar.update(1)
         cam = solve_camera(sightings, info.width, info.height, info.fps, (wm, hm), camera)
         for line in cam.warnings(str(video), camera.default_fov):

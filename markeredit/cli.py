@@ -491,7 +491,7 @@ def cmd_track(a) -> int:
     from nm_core.images import is_image
 
     from .options import TrackFiles
-    from .pipeline import landing_with, save_track, save_track_image
+    from .pipeline import save_track, save_track_image
 
     photo = is_image(a.video)
     if photo:
@@ -513,7 +513,7 @@ def cmd_track(a) -> int:
                        exports=_exports(a), report=a.report, camera=_camera(a, w))
     inputs = (*(a.marker or ()), *_fix_files(a))
     run = _run_options(a, (a.video, *inputs) if photo else inputs)
-    with landing_with(list(zip(a.marker_out or (), m.pictures)), run):
+    with _landing(a, m, run):
         if photo:
             r = save_track_image(image, m.pictures, matcher, files, meta, names=m.names, run=run,
                                  placed=m.keys.placed)
@@ -526,7 +526,7 @@ def cmd_insert_ad(a) -> int:
     from nm_core import load_image
     from nm_core.images import is_image
 
-    from .pipeline import insert_ad, landing_with, save_insert_ad_image
+    from .pipeline import insert_ad, save_insert_ad_image
     from .tracker import Tally
 
     count = len(a.marker or a.corners or ())
@@ -545,7 +545,7 @@ def cmd_insert_ad(a) -> int:
         _check_outputs(a, True, media=((a.output, "output"), (a.debug, "--debug")))
         m = _markers(a, 1, photo)
         run = _run_options(a, (a.video, *inputs))
-        with landing_with(list(zip(a.marker_out or (), m.pictures)), run):
+        with _landing(a, m, run):
             r = save_insert_ad_image(photo, m.pictures, ads, a.output, _matcher(a), fit=a.fit, render=render,
                                      debug=a.debug, run=run, placed=m.keys.placed)
         return _report(a, "ad inserted in", [Tally.of([s]) for s in r.states], 1, a.output, m.names)
@@ -555,7 +555,7 @@ def cmd_insert_ad(a) -> int:
     _check_outputs(a, False, media=((a.output, "output"), (a.debug, "--debug")))
     m = _markers(a, info.frames)
     run = _run_options(a, inputs)
-    with landing_with(list(zip(a.marker_out or (), m.pictures)), run):
+    with _landing(a, m, run):
         r = insert_ad(a.video, m.pictures, ads, a.output, _matcher(a), fit=a.fit, render=render, debug=a.debug,
                       run=run, exports=_exports(a), keys=m.keys)
     return _report(a, "ad inserted in", r.tallies, r.frames, a.output, m.names)
@@ -580,13 +580,15 @@ def cmd_ar(a) -> int:
     m = _markers(a, info.frames)
     inputs = (*(a.marker or ()), *((a.model,) if a.model else ()), *_fix_files(a))
     run = _run_options(a, inputs)
-    with landing_with_markers(a, m, run):
+    with _landing(a, m, run):
         r = render_ar(a.video, m.pictures[0], a.output, _matcher(a), model, config, camera=_camera(a, info.width, exported=False),
                       run=run, keys=m.keys, debug=a.debug, exports=_exports(a))
     return _report(a, "model drawn in", r.tallies, r.frames, a.output, m.names)
 
 
-def landing_with_markers(a, m, run):
+def _landing(a, m: Markers, run):
+    """The command's block, whose outputs land together with the markers taken from
+    --corners that --marker-out saves."""
     from .pipeline import landing_with
 
     return landing_with(list(zip(a.marker_out or (), m.pictures)), run)
