@@ -1,6 +1,7 @@
 """The occlusion matte against the truth: IoU and boundary error on renders with occluders.
 
-    python benchmarks/matte_quality.py [--clips 8] [--frames 60] [--out data/matte_quality] [--method M]
+    python benchmarks/matte_quality.py [--clips 8] [--frames 60] [--first 0] [--out data/matte_quality]
+                                       [--method M]
 
 Renders ``--clips`` random clips of ``stress.py``'s dim-occluder condition (its seeds: a skin-
 coloured blob crossing a poster in falling light) and the video benchmark's occluded variant (a
@@ -78,13 +79,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=int, default=8, help="random dim-occluder clips to render")
     ap.add_argument("--frames", type=int, default=60, help="frames per clip")
+    ap.add_argument("--first", type=int, default=0,
+                    help="the first clip's number (its seed); other numbers give clips to develop on, "
+                         "kept apart from the reported ones")
     ap.add_argument("--out", default="data/matte_quality", help="where the renders and mattes go")
     ap.add_argument("--method", default=None, help="markeredit --method (default: the CLI's default)")
     a = ap.parse_args()
     out = Path(a.out)
     pool = ImagePool("builtin:test")
     folders = []
-    for k in range(a.clips):
+    for k in range(a.first, a.first + a.clips):
         d = out / f"dim-occluder{k}"
         if not done(d, a.frames):
             stress.render_clip("dim-occluder", stress.draw("dim-occluder", k, pool), a.frames, d)

@@ -14,7 +14,7 @@ from nm_core.geometry import (centre_scale, homography_map, inside, invert_map, 
                               sample_replicate)
 from nm_core.synth.photometric import motion_blur
 
-from .light import Light, LightMemory, estimate_light
+from .light import Light, LightMemory, apply_tone, estimate_light, judged_light
 from .motionblur import MIN_LENGTH, Motion, Shutter, fitted_length
 from .occlusion import Blurs, Judge, OcclusionMatte, channel_max, finite_points
 from .tracker import TrackState
@@ -247,13 +247,18 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             beyond = bool((surface & ~covered).any())   # the layer covers part of the surface
             on_surface = _under_gain(roi, seen, surface, sigma) if beyond and (
                 occlusion is not None or motion is not None and (shutter is None or shutter.due)) else None
-            judged = expected
-            if occlusion is not None and beyond:
-                # The matte judges the whole surface, and the layer's light, extrapolated far
-                # beyond a small edit, tends to none (a dimmed surface read as covered): beyond
-                # the layer, it is judged under the light measured on all of the surface.
-                whole = _light(roi, seen, surface, on_surface[1], sigma)(seen)
-                judged = np.where(covered[..., None], expected, whole)
+            judged, level = expected, None
+            if occlusion is not None:
+                # The matte judges the whole surface under a light that cannot take an occluder
+                # for light (``judged_light``), read on all of the surface that is not plainly
+                # something else (the layer's light, extrapolated far beyond a small edit,
+                # tends to none: a dimmed surface read as covered).
+                # (an occluder's soft edge is part occluder without being plainly so)
+                lit = on_surface[1] if beyond else clean
+                lit = lit & ~cv2.dilate((surface & ~lit).view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+                j = judged_light(roi, seen if light.tone is None else apply_tone(seen, light.tone),
+                                 lit if lit.any() else surface, sigma)
+                judged, level = j.expected, j.level
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
                 shutter = shutter or Shutter()
@@ -295,8 +300,7 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
                     second = lambda: judge.visibility(marker, frame, state.map if state.map is not None
                                                       else homography_map(state.homography, hm, wm))
                 matte = occlusion(roi, judged, np.where((border >= 0)[..., None], p, np.nan),
-                                  confidence=conf, blurs=blurs,
-                                  judge=second)
+                                  confidence=conf, blurs=blurs, judge=second, level=level)
             if relight:
                 col = light(col)
             if grain:

@@ -9,7 +9,7 @@ import numpy as np
 
 from nm_core.filters import wide_blur
 
-from .occlusion import channel_max
+from .occlusion import SATURATED, channel_max
 
 
 def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float,
@@ -27,6 +27,56 @@ def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, 
 def covered_blur(img: np.ndarray, covered: np.ndarray, sigma: float) -> np.ndarray:
     """``img`` ``(h, w, 3)`` on the ``covered`` pixels, 0 elsewhere, blurred over ``sigma``."""
     return wide_blur(img * covered.astype(np.float32)[..., None], sigma)
+
+
+CAST_SMOOTH = 4.0    # the judged light's colour varies this many times more slowly than its level
+PRIOR_LEVELS = 20.0  # print contrast (levels, in full light) below which the local gain leans on the slow light's
+GAIN_RANGE = (0.5, 2.0)   # the local gain's bounds, relative to the slow light's
+UNCLIPPED_SHARE = 0.25    # the share of the marker that must be unclipped to read the light there alone
+
+
+@dataclass(frozen=True)
+class Judged:
+    """The marker as it should look in the frame, to judge what covers it: ``expected``
+    ``(h, w, 3)``, and the light's ``level`` ``(h, w)`` there (the share of full light)."""
+
+    expected: np.ndarray
+    level: np.ndarray
+
+
+def judged_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray,
+                 sigma: float) -> Judged:
+    """The light a frame shows on the marker, modelled so that it cannot take an occluder for
+    light: its colour varies slowly (over ``CAST_SMOOTH * sigma``), and, over ``sigma``, a grey
+    gain and a grey offset fit the frame to the marker so lit, pooled over the channels.
+
+    A gain per channel over ``sigma`` (``shading``, right for the insert's colours) explains a
+    hand as wide as ``sigma`` as a patch of coloured light. Light does not do that: it changes
+    colour slowly, and over a short distance only its level and, where a highlight comes or
+    goes, a white offset. The local gain is bounded to ``GAIN_RANGE`` times the slow light's
+    (a flat occluder over a textured print is not the print in no light), and where the print
+    is nearly flat it leans on the slow light's (``PRIOR_LEVELS``), the offset taking the rest.
+    marker_roi: the marker as printed, through the light's tone curve where it has one."""
+    m = marker_roi.astype(np.float32)
+    # a clipped channel says only that the light is at least so bright: each channel is read
+    # where it is not (unless too little of the marker is)
+    use = covered[..., None] & (frame_roi < SATURATED)
+    if use.sum() < UNCLIPPED_SHARE * 3 * covered.sum():
+        use = np.repeat(covered[..., None], 3, -1)
+    c = use.astype(np.float32)
+    wide = CAST_SMOOTH * sigma
+    slow = np.clip((wide_blur(frame_roi * c, wide) + 1.0) / (wide_blur(m * c, wide) + 1.0), 0.02, 4.0)
+    q = slow * m
+    pooled = lambda x: wide_blur((x * c).sum(-1), sigma)   # over the channels, then the neighbourhood
+    n = np.maximum(pooled(np.ones_like(q)), 1e-6)
+    mq, mf = pooled(q) / n, pooled(frame_roi) / n
+    var = pooled(q * q) / n - mq * mq
+    cov = pooled(q * frame_roi) / n - mq * mf
+    level = (slow[..., 0] + slow[..., 1] + slow[..., 2]) / 3
+    prior = (PRIOR_LEVELS * np.minimum(level, 1.0)) ** 2
+    gain = np.clip((np.maximum(cov, 0) + prior) / (np.maximum(var, 0) + prior), *GAIN_RANGE)
+    offset = mf - gain * mq
+    return Judged((gain[..., None] * q + offset[..., None]).astype(np.float32), (gain * level).astype(np.float32))
 
 
 TONE_BINS = 16

@@ -60,6 +60,10 @@ class OcclusionConfig:
     confirm: float = 0.05   # share of a covered blob the judge must see hidden for it to stay
     refine: int = 4         # frame pixels the matte's edge may move onto the frame's own edges (0: not)
     refine_eps: float = 2e-3   # colour variance (in [0, 1] units) below which an edge is not one
+    dimmest: float = 0.25   # the light level (share of full) down to which ``noise`` shrinks with it
+    noisy: float = 3.0      # sensor noise (levels, std) from which the residual is judged smoothed ...
+    smooth: float = 1.5     # ... over this many frame pixels (Gaussian sigma)
+    above_noise: float = 3.0   # the tolerance is at least this many times the (smoothed) noise
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,7 @@ HIGHLIGHT_SMOOTH = 2.0   # frame pixels over which a highlight's added light is 
 HIGHLIGHT_FLOOR = 150.0  # a highlight's every channel is at least this bright (it is near white)
 
 
-def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float) -> np.ndarray:
+def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float | np.ndarray) -> np.ndarray:
     """How far ``frame`` ``(h, w, 3)`` is from ``expected`` plus a highlight ``(h, w)``: a
     specular highlight adds the light's white to every channel alike, smoothly over the
     surface. The added light is read as the smoothed least lift over the channels (sensor-clipped
@@ -139,6 +143,24 @@ def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float) -> n
     misfit = channel_max(np.where(free, np.abs(r - lift[..., None]), 0))
     bright = channel_min(frame) >= HIGHLIGHT_FLOOR
     return np.where((lift > noise) & bright, misfit, np.inf).astype(np.float32)
+
+
+NOISE_SAMPLES = 20_000   # residual pixels the frame's noise is read from
+
+
+def sensor_noise(residual: np.ndarray, on: np.ndarray) -> float:
+    """The frame's noise (8-bit levels, standard deviation per channel) read from the
+    ``residual`` ``(h, w, 3)`` of frame minus expected marker over the marker pixels ``on``
+    ``(h, w)``: the robust spread (MAD) of its fine detail, which occluders, misfit light and
+    the print's edges barely touch."""
+    r = residual.mean(-1, dtype=np.float32)
+    hp = (r - cv2.GaussianBlur(r, (0, 0), 1.5))[on]
+    if hp.size < 50:
+        return 0.0
+    hp = hp[::max(1, hp.size // NOISE_SAMPLES)]
+    # the mean of 3 channels' noise has 1/sqrt(3) of one channel's; the blur's residual keeps
+    # about 0.9 of white noise
+    return 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) * np.sqrt(3.0) / 0.9
 
 
 def is_grey(picture: np.ndarray) -> bool:
@@ -312,7 +334,8 @@ class OcclusionMatte:
     def __call__(self, frame: np.ndarray, expected: np.ndarray,
                  p: np.ndarray, confidence: np.ndarray | None = None,
                  blurs: Callable[[], Blurs] | None = None,
-                 judge: Callable[[], np.ndarray] | None = None) -> np.ndarray:
+                 judge: Callable[[], np.ndarray] | None = None,
+                 level: np.ndarray | None = None) -> np.ndarray:
         """frame, expected: ``(h, w, 3)`` float32 ROI of the frame and the relit marker there;
         p: ``(h, w, 2)`` marker coordinates of the ROI's pixels (NaN off the marker);
         confidence: ``(h, w)`` the track's confidence there (less sure: more tolerant);
@@ -320,7 +343,11 @@ class OcclusionMatte:
         motion-blurred frame's surface blurs unevenly as it turns or bends), asked for only
         when something may cover the marker (None: none, and every blob is asked about);
         judge: the marker's visibility ``(Hm, Wm)`` from a second opinion (see ``Judge``),
-        asked for only when something is found to cover the marker.
+        asked for only when something is found to cover the marker;
+        level: ``(h, w)`` the light's level there (the expected marker's share of the marker as
+        printed; None: full light): in dim light an occluder differs from the print by a
+        fraction of what it does in full light, and so does everything the tolerance's floor
+        forgives but the sensor's noise, which is measured in the frame.
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         # a camera's sensor clips: a print lit beyond full scale shows as white, not covered
@@ -329,6 +356,16 @@ class OcclusionMatte:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)
         on = finite_points(p)
+        # Noise is judged as measured: a noisy frame (dim light, a camera's gain) is compared
+        # smoothed, where an occluder's residual stays and the noise's falls
+        noise = sensor_noise(frame - expected, on)
+        smoothed = noise >= cfg.noisy
+        if smoothed:
+            soften = lambda x: cv2.GaussianBlur(x, (0, 0), cfg.smooth)
+            frame, expected = soften(frame), soften(expected)
+            noise /= 2.0 * np.sqrt(np.pi) * cfg.smooth   # white noise under a Gaussian
+        dim = 1.0 if level is None else np.clip(level, cfg.dimmest, 1.0)
+        floor = np.maximum(cfg.noise * dim, cfg.above_noise * noise)
         sharp = expected
         # The frame must leave the envelope of the marker's values within a few pixels to
         # count as covered: a misregistered marker stays inside it, an occluder does not;
@@ -341,17 +378,18 @@ class OcclusionMatte:
         off = off_by(sharp)
         luma = (sharp[..., 0] + sharp[..., 1] + sharp[..., 2]) / 3   # (a last-axis mean is several times slower)
         contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
-        tol = cfg.noise + cfg.edge * contrast
+        tol = floor + cfg.edge * contrast
         if self._nothing_covers(off / tol, on):
             return self._clear(on)
         other = blurs() if blurs is not None else Blurs()
         variants = tuple(np.minimum(v, 255.0) for v in other.variants)
         variants = tuple(grey(v) for v in variants) if self.grey else variants
+        variants = tuple(soften(v) for v in variants) if smoothed else variants
         for e in (*self._defocus(frame, sharp, on), *variants):
             off = np.minimum(off, off_by(e))
         # a highlight's white is judged against the noise alone: the print's contrast
         # excuses misregistration, not colour
-        off = np.minimum(off, highlight_misfit(frame, sharp, cfg.noise) * (tol / cfg.noise))
+        off = np.minimum(off, highlight_misfit(frame, sharp, floor) * (tol / floor))
         if confidence is not None:
             tol = tol * (2.0 - np.clip(np.nan_to_num(confidence) / cfg.unsure, 0, 1))
         score = off / tol
