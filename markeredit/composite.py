@@ -153,6 +153,12 @@ CHECKED_BLUR = 1.5
 # there is to read; it ate the bend-and-glare test's edit).
 MARGIN_FROM = 12.0
 
+# The light level (share of the marker as printed, the median over the layer) under which the
+# matte judges the surface under ``judged_light``: there a gain per channel takes an occluder
+# for light. (In full light the occluder is plainly unlike the print and kept out of the light,
+# and a gain per channel follows what a fold of coloured fabric reflects onto itself.)
+DIM_LIGHT = 0.6
+
 
 def _under_gain(roi: np.ndarray, seen: np.ndarray, mask: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """The marker ``seen`` ``(h, w, 3)`` under the gain alone measured on the ``mask`` pixels
@@ -248,17 +254,24 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             on_surface = _under_gain(roi, seen, surface, sigma) if beyond and (
                 occlusion is not None or motion is not None and (shutter is None or shutter.due)) else None
             judged, level = expected, None
-            if occlusion is not None:
-                # The matte judges the whole surface under a light that cannot take an occluder
-                # for light (``judged_light``), read on all of the surface that is not plainly
-                # something else (the layer's light, extrapolated far beyond a small edit,
-                # tends to none: a dimmed surface read as covered).
-                # (an occluder's soft edge is part occluder without being plainly so)
+            dim = occlusion is not None and float(np.median(light.gain[covered].mean(-1))) < DIM_LIGHT
+            if dim:
+                # In dim light an occluder is never plainly unlike the print, so the light is
+                # read over it too, and a gain per channel takes a hand for a patch of light:
+                # the matte judges the surface under a light that cannot (``judged_light``),
+                # read on all of the surface not plainly something else, away from its rim
+                # (an occluder's soft edge is part occluder without being plainly so).
                 lit = on_surface[1] if beyond else clean
                 lit = lit & ~cv2.dilate((surface & ~lit).view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
                 j = judged_light(roi, seen if light.tone is None else apply_tone(seen, light.tone),
                                  lit if lit.any() else surface, sigma)
                 judged, level = j.expected, j.level
+            elif occlusion is not None and beyond:
+                # The matte judges the whole surface, and the layer's light, extrapolated far
+                # beyond a small edit, tends to none (a dimmed surface read as covered): beyond
+                # the layer, it is judged under the light measured on all of the surface.
+                whole = _light(roi, seen, surface, on_surface[1], sigma)(seen)
+                judged = np.where(covered[..., None], expected, whole)
             L, blurs = 0.0, lambda: Blurs((), strong=False)    # a still or unmoving marker: sharp
             if motion is not None:
                 shutter = shutter or Shutter()

@@ -61,7 +61,7 @@ class OcclusionConfig:
     refine: int = 4         # frame pixels the matte's edge may move onto the frame's own edges (0: not)
     refine_eps: float = 2e-3   # colour variance (in [0, 1] units) below which an edge is not one
     dimmest: float = 0.25   # the light level (share of full) down to which ``noise`` shrinks with it
-    noisy: float = 3.0      # sensor noise (levels, std) from which the residual is judged smoothed ...
+    noisy: float = 3.0      # sensor noise (levels, std) from which a dim frame is judged smoothed ...
     smooth: float = 1.5     # ... over this many frame pixels (Gaussian sigma)
     above_noise: float = 3.0   # the tolerance is at least this many times the (smoothed) noise
 
@@ -145,22 +145,35 @@ def highlight_misfit(frame: np.ndarray, expected: np.ndarray, noise: float | np.
     return np.where((lift > noise) & bright, misfit, np.inf).astype(np.float32)
 
 
-NOISE_SAMPLES = 20_000   # residual pixels the frame's noise is read from
+NOISE_SAMPLES = 20_000   # residual pixels the frame's noise is read from ...
+FLAT_PRINT = 10.0        # ... where the print's 3x3 contrast is under this many levels (its edges
+NOISE_FROM = 500         # misregistered are no noise), if there are this many such pixels
 
 
-def sensor_noise(residual: np.ndarray, on: np.ndarray) -> float:
-    """The frame's noise (8-bit levels, standard deviation per channel) read from the
-    ``residual`` ``(h, w, 3)`` of frame minus expected marker over the marker pixels ``on``
-    ``(h, w)``: the robust spread (MAD) of its fine detail, which occluders, misfit light and
-    the print's edges barely touch."""
-    r = residual.mean(-1, dtype=np.float32)
-    hp = (r - cv2.GaussianBlur(r, (0, 0), 1.5))[on]
+def print_contrast(expected: np.ndarray) -> np.ndarray:
+    """The print's local contrast ``(h, w)``: the range of ``expected`` ``(h, w, 3)``'s luma
+    over 3x3 pixels."""
+    luma = (expected[..., 0] + expected[..., 1] + expected[..., 2]) / 3   # (a last-axis mean is several times slower)
+    return cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
+
+
+def sensor_noise(frame: np.ndarray, expected: np.ndarray, on: np.ndarray,
+                 contrast: np.ndarray | None = None) -> float:
+    """The frame's noise (8-bit levels, standard deviation per channel) over the marker pixels
+    ``on`` ``(h, w)``: the robust spread (MAD) of the fine detail of ``frame`` minus
+    ``expected`` ``(h, w, 3)``, read where the print is flat (``FLAT_PRINT``; its edges,
+    slightly misregistered, are no noise), which occluders and misfit light barely touch.
+    contrast: ``print_contrast(expected)`` where the caller has it."""
+    contrast = print_contrast(expected) if contrast is None else contrast
+    flat = on & (contrast < FLAT_PRINT)
+    r = (frame - expected).mean(-1, dtype=np.float32)
+    hp = (r - cv2.GaussianBlur(r, (0, 0), 1.5))[flat if flat.sum() >= NOISE_FROM else on]
     if hp.size < 50:
         return 0.0
     hp = hp[::max(1, hp.size // NOISE_SAMPLES)]
     # the mean of 3 channels' noise has 1/sqrt(3) of one channel's; the blur's residual keeps
-    # about 0.9 of white noise
-    return 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) * np.sqrt(3.0) / 0.9
+    # about 0.95 of white noise
+    return 1.4826 * float(np.median(np.abs(hp - np.median(hp)))) * np.sqrt(3.0) / 0.95
 
 
 def is_grey(picture: np.ndarray) -> bool:
@@ -344,10 +357,11 @@ class OcclusionMatte:
         when something may cover the marker (None: none, and every blob is asked about);
         judge: the marker's visibility ``(Hm, Wm)`` from a second opinion (see ``Judge``),
         asked for only when something is found to cover the marker;
-        level: ``(h, w)`` the light's level there (the expected marker's share of the marker as
-        printed; None: full light): in dim light an occluder differs from the print by a
-        fraction of what it does in full light, and so does everything the tolerance's floor
-        forgives but the sensor's noise, which is measured in the frame.
+        level: ``(h, w)`` the light's level there in a dim frame (the expected marker's share of
+        the marker as printed; None: not dim): in dim light an occluder differs from the print
+        by a fraction of what it does in full light, and so does everything the tolerance's
+        floor forgives but the sensor's noise, which is measured in the frame (and, where it is
+        ``noisy``, judged smoothed).
         Returns the matte ``(h, w)`` float32: 1 where the marker is covered."""
         cfg = self.cfg
         # a camera's sensor clips: a print lit beyond full scale shows as white, not covered
@@ -356,10 +370,11 @@ class OcclusionMatte:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)
         on = finite_points(p)
-        # Noise is judged as measured: a noisy frame (dim light, a camera's gain) is compared
-        # smoothed, where an occluder's residual stays and the noise's falls
-        noise = sensor_noise(frame - expected, on)
-        smoothed = noise >= cfg.noisy
+        # Noise is judged as measured: a noisy dim frame (a camera's gain) is compared smoothed,
+        # where an occluder's residual stays and the noise's falls
+        contrast = print_contrast(expected)   # it excuses misregistration (smoothed or not)
+        noise = sensor_noise(frame, expected, on, contrast)
+        smoothed = level is not None and noise >= cfg.noisy
         if smoothed:
             soften = lambda x: cv2.GaussianBlur(x, (0, 0), cfg.smooth)
             frame, expected = soften(frame), soften(expected)
@@ -376,8 +391,6 @@ class OcclusionMatte:
             return channel_max(np.maximum(np.maximum(lo - frame, frame - hi), 0))
 
         off = off_by(sharp)
-        luma = (sharp[..., 0] + sharp[..., 1] + sharp[..., 2]) / 3   # (a last-axis mean is several times slower)
-        contrast = cv2.dilate(luma, np.ones((3, 3))) - cv2.erode(luma, np.ones((3, 3)))
         tol = floor + cfg.edge * contrast
         if self._nothing_covers(off / tol, on):
             return self._clear(on)

@@ -269,3 +269,49 @@ def test_the_matte_s_edge_follows_the_occluder_s_own_outline():
     (refined, iou), (raw, _) = edge_error(OcclusionConfig()), edge_error(OcclusionConfig(refine=0))
     assert refined <= 0.75 and refined < raw and iou >= 0.97, (refined, raw, iou)
 
+
+
+def test_a_hand_over_a_print_in_dim_light_is_matted():
+    """A skin-coloured hand comes in over the outline of a print lit at a quarter of full
+    light, under the sensor's noise. It is plain to see, but never far from the print in
+    levels, and a gain per channel would read it as a patch of coloured light: the matte must
+    still find it, and nothing else."""
+    from markeredit.occlusion import OcclusionMatte
+
+    rng = np.random.default_rng(5)
+    hm, wm = 150, 200
+    marker = make_poster(np.random.default_rng(2), hm, wm)
+    H = np.array([[1.0, 0, 30], [0, 1.0, 25], [0, 0, 1]])
+    ramp = np.linspace(0.22, 0.32, wm, dtype=np.float32)[None, :, None]   # a quarter, lit from one side
+    layer = Layer(np.full((hm, wm, 3), (40, 160, 60), np.uint8), np.ones((hm, wm), np.float32))
+    matte = OcclusionMatte((hm, wm))
+    ys, xs = np.mgrid[0:200, 0:260]
+    for i in range(6):
+        frame = np.full((200, 260, 3), 15.0, np.float32)
+        frame[25:175, 30:230] = marker * ramp
+        hand = ((xs - (10 + 14 * i)) / 34.0) ** 2 + ((ys - 100) / 26.0) ** 2 <= 1   # from the left, over the outline
+        frame[hand] = np.float32([200, 140, 110]) * 0.27
+        frame = np.clip(frame + rng.normal(0, 5.0, frame.shape), 0, 255).astype(np.uint8)
+        got = composite(frame, layer, _state(H), marker=marker, occlusion=matte)
+    x0, y0, x1, y1 = got.roi
+    covered = np.zeros((200, 260), bool)
+    covered[y0:y1, x0:x1] = got.matte > 0.5
+    on = np.zeros((200, 260), bool)
+    on[25:175, 30:230] = True
+    truth = hand & on
+    assert (covered & truth).sum() / (covered | truth).sum() >= 0.7
+    assert (covered & ~truth).sum() < 0.02 * on.sum()
+
+
+@pytest.mark.parametrize("sigma", [1.5, 4.0, 8.0])
+def test_the_frame_s_noise_is_read_past_the_print_and_an_occluder(sigma):
+    """The matte's noise is the sensor's: read from the frame against the print, neither the
+    print's edges (slightly misregistered) nor a flat occluder over a fifth of it count."""
+    from markeredit.occlusion import sensor_noise
+
+    rng = np.random.default_rng(1)
+    marker = make_poster(np.random.default_rng(8), 150, 200).astype(np.float32)
+    frame = np.roll(marker, 1, axis=1) + rng.normal(0, sigma, marker.shape).astype(np.float32)
+    frame[40:110, 60:120] = 90.0 + rng.normal(0, sigma, (70, 60, 3))
+    got = sensor_noise(frame, marker, np.ones((150, 200), bool))
+    assert 0.75 * sigma <= got <= 1.35 * sigma, got
