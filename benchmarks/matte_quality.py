@@ -1,7 +1,7 @@
 """The occlusion matte against the truth: IoU and boundary error on renders with occluders.
 
     python benchmarks/matte_quality.py [--clips 8] [--frames 60] [--first 0] [--out data/matte_quality]
-                                       [--method M]
+                                       [--method M] [--sheet FILE.png]
 
 Renders ``--clips`` random clips of ``stress.py``'s dim-occluder condition (its seeds: a skin-
 coloured blob crossing a poster in falling light) and the video benchmark's occluded variant (a
@@ -13,7 +13,8 @@ frame's matte (covered where above 0.5) with the occluder's true footprint on th
   boundary and back, averaged both ways (the same frames);
 - false frames: frames where nothing covers the poster and the matte covers ``MIN_TRUE`` or more.
 
-Per clip the mean and the worst frame; over all clips the mean and the worst clip.
+Per clip the mean and the worst frame; over all clips the mean and the worst clip. ``--sheet``:
+each clip's most covered frame, brightened, the matte in magenta and the truth's outline in green.
 """
 from __future__ import annotations
 
@@ -64,6 +65,26 @@ def score(folder: Path, track: Path) -> dict:
     return {"iou": ious, "err": errs, "false": false}
 
 
+def sheet_tile(folder: Path, track: Path, width: int = 240) -> np.ndarray:
+    """The clip's frame where the occluder covers most of the poster, brightened to a mean of
+    128 (the dim frames are hard to see), with the matte in magenta over it and the truth's
+    outline in green, ``width`` pixels wide."""
+    import imageio.v2 as imageio
+
+    truth = np.load(folder / "occluded.npy", mmap_mode="r")
+    i = int(np.argmax(np.asarray(truth).reshape(len(truth), -1).sum(1)))
+    with imageio.get_reader(str(folder / "video.mp4")) as r:
+        frame = r.get_data(i).astype(np.float32)
+    f = np.clip(frame * (128.0 / max(float(frame.mean()), 1.0)), 0, 255)
+    m = cv2.imread(str(track.parent / f"{track.stem}_matte.{i + 1:04d}.png"), cv2.IMREAD_UNCHANGED)
+    a = (m.astype(np.float32) / 65535.0)[..., None] * 0.6 if m is not None else 0.0
+    f = (f * (1 - a) + np.float32([255, 0, 255]) * a).astype(np.uint8)
+    outline, _ = cv2.findContours(np.asarray(truth[i]).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(f, outline, -1, (0, 255, 0), 2)
+    cv2.putText(f, f"{folder.name} #{i}", (8, 30), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 0), 2)
+    return cv2.resize(f, (width, round(f.shape[0] * width / f.shape[1])), interpolation=cv2.INTER_AREA)
+
+
 def _f(stat, values: list, digits: int = 2) -> str:
     """A statistic of the finite values, or "-" where there are none (no matte to measure)."""
     v = [x for x in values if np.isfinite(x)]
@@ -84,6 +105,7 @@ def main() -> None:
                          "kept apart from the reported ones")
     ap.add_argument("--out", default="data/matte_quality", help="where the renders and mattes go")
     ap.add_argument("--method", default=None, help="markeredit --method (default: the CLI's default)")
+    ap.add_argument("--sheet", default=None, help="a contact sheet (PNG) of each clip's most covered frame")
     a = ap.parse_args()
     out = Path(a.out)
     pool = ImagePool("builtin:test")
@@ -115,6 +137,11 @@ def main() -> None:
         rows.append(s)
         print(f"| {d.name} | {_f(np.mean, s['iou'], 3)} | {_f(np.min, s['iou'], 3)} | {_f(np.mean, s['err'])} | "
               f"{_f(np.max, s['err'])} | {s['false']} |", flush=True)
+    if a.sheet:
+        tiles = [sheet_tile(d, d / "track.json") for d in folders]
+        tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % 3)
+        grid = np.concatenate([np.concatenate(tiles[k:k + 3], 1) for k in range(0, len(tiles), 3)], 0)
+        save_image(a.sheet, grid)
     iou = [np.mean(s["iou"]) for s in rows if s["iou"]]
     every = lambda key: [x for s in rows for x in s[key]]
     print(f"| all {len(rows)} clips | {_f(np.mean, iou, 3)} (worst clip {_f(np.min, iou, 3)}) | "
