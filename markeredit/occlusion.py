@@ -370,17 +370,19 @@ class OcclusionMatte:
             grey = lambda x: np.repeat(x.mean(-1, keepdims=True), 3, -1)
             frame, expected = grey(frame), grey(expected)
         on = finite_points(p)
-        # Noise is judged as measured: a noisy dim frame (a camera's gain) is compared smoothed,
-        # where an occluder's residual stays and the noise's falls
         contrast = print_contrast(expected)   # it excuses misregistration (smoothed or not)
-        noise = sensor_noise(frame, expected, on, contrast)
-        smoothed = level is not None and noise >= cfg.noisy
-        if smoothed:
-            soften = lambda x: cv2.GaussianBlur(x, (0, 0), cfg.smooth)
-            frame, expected = soften(frame), soften(expected)
-            noise /= 2.0 * np.sqrt(np.pi) * cfg.smooth   # white noise under a Gaussian
-        dim = 1.0 if level is None else np.clip(level, cfg.dimmest, 1.0)
-        floor = np.maximum(cfg.noise * dim, cfg.above_noise * noise)
+        floor, smoothed = cfg.noise, False
+        if level is not None:
+            # In dim light the floor falls with the light, down to the noise as measured: a
+            # noisy frame (a camera's gain) is compared smoothed, where an occluder's residual
+            # stays and the noise's falls.
+            noise = sensor_noise(frame, expected, on, contrast)
+            smoothed = noise >= cfg.noisy
+            if smoothed:
+                soften = lambda x: cv2.GaussianBlur(x, (0, 0), cfg.smooth)
+                frame, expected = soften(frame), soften(expected)
+                noise /= 2.0 * np.sqrt(np.pi) * cfg.smooth   # white noise under a Gaussian
+            floor = np.maximum(cfg.noise * np.clip(level, cfg.dimmest, 1.0), cfg.above_noise * noise)
         sharp = expected
         # The frame must leave the envelope of the marker's values within a few pixels to
         # count as covered: a misregistered marker stays inside it, an occluder does not;
