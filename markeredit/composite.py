@@ -140,17 +140,15 @@ class Composited:
 
 
 # Frame pixels of motion blur from which every blob the matte finds needs the judge's
-# confirmation: blur is what it most often takes for cover (the street sign's fast pans). In a
-# sharp frame only blobs away from the outline are asked about: what crosses it there is plainly
-# in front, and the network finds less of a sharp occluder than the matte (asked about every
-# blob of the occluded variant, it cost 0.17 dB over the occluders;
-# `benchmarks/video_benchmark.py --options`).
+# confirmation: blur is what it most often takes for cover (a fast pan). In a sharp frame only
+# blobs away from the outline are asked about: what crosses it there is plainly in front, and
+# the network finds less of a sharp occluder than the matte, so asking it would drop some.
 CHECKED_BLUR = 1.5
 
 # The light's smoothness (sigma, px) from which a pixel's margin around what is plainly not the
 # marker is left out of it: an occluder's soft edge is part occluder without being plainly so,
-# and a light this smooth loses nothing to the margin (under a small edit it is much of what
-# there is to read; it ate the bend-and-glare test's edit).
+# and a light this smooth loses nothing to the margin (a finer light, under a small edit, would
+# lose much of what there is to read, and misread the edit's surface as covered).
 MARGIN_FROM = 12.0
 
 # The light level (share of the marker as printed, the median over the layer) under which the

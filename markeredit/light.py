@@ -171,8 +171,8 @@ class LightMemory:
     """What the frames before chose for one surface's light: with a tone curve or without.
 
     Where the two explain the frame about equally well, a choice made afresh each frame
-    flips between them, and the insert's colour with it (a street sign's red between 148 and
-    162 on alternate frames, the frame itself steady). A video's light therefore keeps its
+    flips between them, and the insert's colour with it (a red that changes by a tenth on
+    alternate frames while the frame itself is steady). A video's light therefore keeps its
     model until the other wins clearly (the curve's error under ``CURVE_MARGIN`` of the gain's
     alone, or the gain alone no worse than the curve) for ``SWITCH_AFTER`` frames in a row: a
     real change of light passes within a few frames, a misreading in one frame never does."""

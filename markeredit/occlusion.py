@@ -309,8 +309,8 @@ class OcclusionMatte:
 
         The network finds under half of a real occluder's pixels, so it cannot draw the
         matte; but where it sees none of a blob covered, the blob is what the camera did to an
-        uncovered print (on the street sign's fast pans, a fifth of the surface; 0 of it seen
-        covered by the network, ``benchmarks/visibility.py``)."""
+        uncovered print (a fast pan's blur can leave a fifth of a sign unlike its print; the
+        network sees none of it covered, ``benchmarks/visibility.py``)."""
         near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * self.cfg.join + 1, 2 * self.cfg.join + 1))
         n, lab = cv2.connectedComponents(cv2.dilate(core, near), connectivity=8)
         lab = np.where(core > 0, lab, 0)

@@ -148,7 +148,7 @@ class Smoother:
     (it is exact for motion of its degree) while averaging the measurement noise away.
 
     A hand-held camera's shake is motion that no low-degree fit follows: smoothed away, it
-    left the street sign's track 3.5 px (median) off the sign. So where the frames are pushed
+    leaves the track pixels off the marker. So where the frames are pushed
     with the states and the smoothing moves a corner by more than ``SMOOTH_CHECKED`` px, the
     smoothed placement is kept only if it shows the marker (``band_correlation``) about as well
     as the measured one; else the frame keeps its measurement.
