@@ -15,9 +15,9 @@ from .occlusion import SATURATED, channel_max
 def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, sigma: float,
             frame_blur: np.ndarray | None = None) -> np.ndarray:
     """The light on the marker: the smooth per-channel ratio of the frame to the marker as
-    printed, ``(h, w, 3)``. Normalised convolution over the covered pixels keeps the
-    background out; the ratio is blurred over ``sigma`` pixels so that texture cancels and
-    only shading and colour cast remain. frame_blur: the frame's half of it
+    printed, ``(h, w, 3)``. Normalised convolution over the covered pixels (``(h, w)``, or
+    ``(h, w, 3)`` per channel) keeps the background out; the ratio is blurred over ``sigma``
+    pixels so that texture cancels and only shading and colour cast remain. frame_blur: the frame's half of it
     (``covered_blur(frame_roi, covered, sigma)``) where the caller has it already."""
     num = covered_blur(frame_roi, covered, sigma) if frame_blur is None else frame_blur
     gain = (num + 1.0) / (covered_blur(marker_roi, covered, sigma) + 1.0)
@@ -25,8 +25,10 @@ def shading(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndarray, 
 
 
 def covered_blur(img: np.ndarray, covered: np.ndarray, sigma: float) -> np.ndarray:
-    """``img`` ``(h, w, 3)`` on the ``covered`` pixels, 0 elsewhere, blurred over ``sigma``."""
-    return wide_blur(img * covered.astype(np.float32)[..., None], sigma)
+    """``img`` ``(h, w, 3)`` on the ``covered`` pixels ``(h, w)`` (or, per channel,
+    ``(h, w, 3)``), 0 elsewhere, blurred over ``sigma``."""
+    c = covered.astype(np.float32)
+    return wide_blur(img * (c if c.ndim == 3 else c[..., None]), sigma)
 
 
 CAST_SMOOTH = 4.0    # the judged light's colour varies this many times more slowly than its level
@@ -63,12 +65,11 @@ def judged_light(frame_roi: np.ndarray, marker_roi: np.ndarray, covered: np.ndar
     use = covered[..., None] & (frame_roi < SATURATED)
     if use.sum() < UNCLIPPED_SHARE * 3 * covered.sum():
         use = np.repeat(covered[..., None], 3, -1)
-    c = use.astype(np.float32)
-    wide = CAST_SMOOTH * sigma
-    slow = np.clip((wide_blur(frame_roi * c, wide) + 1.0) / (wide_blur(m * c, wide) + 1.0), 0.02, 4.0)
+    slow = shading(frame_roi, m, use, CAST_SMOOTH * sigma)
     q = slow * m
+    c = use.astype(np.float32)
     pooled = lambda x: wide_blur((x * c).sum(-1), sigma)   # over the channels, then the neighbourhood
-    n = np.maximum(pooled(np.ones_like(q)), 1e-6)
+    n = np.maximum(wide_blur(c.sum(-1), sigma), 1e-6)
     mq, mf = pooled(q) / n, pooled(frame_roi) / n
     var = pooled(q * q) / n - mq * mq
     cov = pooled(q * frame_roi) / n - mq * mf
