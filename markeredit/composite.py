@@ -252,7 +252,8 @@ def composite(frame: np.ndarray, layer: Layer, state: TrackState, planar: bool =
             on_surface = _under_gain(roi, seen, surface, sigma) if beyond and (
                 occlusion is not None or motion is not None and (shutter is None or shutter.due)) else None
             judged, level = expected, None
-            dim = occlusion is not None and float(np.median(light.gain[covered].mean(-1))) < DIM_LIGHT
+            dim = occlusion is not None and float(np.median(
+                ((light.gain[..., 0] + light.gain[..., 1] + light.gain[..., 2]) / 3)[covered])) < DIM_LIGHT
             if dim:
                 # In dim light an occluder is never plainly unlike the print, so the light is
                 # read over it too, and a gain per channel takes a hand for a patch of light:
